@@ -1,0 +1,286 @@
+"""Anny adapter (the default body model, embedded in the ``anny`` wheel).
+
+Frame and pose
+--------------
+* Anny's frame: Z up, metres, the body faces -Y, the subject's left is +X.
+* ``pose`` (B, 22, 3): axis-angle of the 22 body joints ``ANNY_BODY_JOINTS`` (root
+  first), in Anny's ``local-ref`` parameterisation: each joint's rotation is a delta in
+  world-aligned axes relative to Anny's reference A-pose (arms about 48 degrees down).
+  All other bones (fingers, toes, twist bones, eyes) stay at identity.
+* The root (pelvis) joint sits at the origin for every shape; ``pose[:, 0]`` rotates the
+  body about it and ``transl`` moves it. So the zero pose gives the reference A-pose
+  with the root at the origin: ``rest_vertices - root`` up to the A-pose/rest offset
+  (at most about 1.5 cm, at the arms). ``upright_orient`` turns the body upright and
+  facing an OpenCV camera (x right, y down, z forward).
+
+Shape
+-----
+``shape`` (B, 6 [+ L]): Anny's six phenotypes (gender, age, muscle, weight, height,
+proportions) in Anny's own units (each in [0, 1] for real people; gender 0 male,
+1 female; adults have age about 0.77-0.83), then optional local blendshapes chosen by
+name (in [-1, 1]). The model is built with ``extrapolate_phenotypes=True``: inside
+[0, 1] it is exactly Anny; outside, each phenotype continues linearly along its
+nearest segment, so gradients never vanish at the borders (a clamp would zero them).
+Keep estimates inside [0, 1] with the shape prior (``everybody.priors``).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import warnings
+from pathlib import Path
+
+import numpy as np
+import roma
+import torch
+
+from everybody.body.base import BodyModel, BodyOutput, check_inputs
+from everybody.body.parts import NUM_PARTS, bone_to_part
+
+ANNY_BODY_JOINTS: tuple[str, ...] = (
+    "root", "spine05", "spine04", "spine03", "spine02", "spine01", "neck01", "head",
+    "clavicle.L", "upperarm01.L", "lowerarm01.L", "wrist.L",
+    "clavicle.R", "upperarm01.R", "lowerarm01.R", "wrist.R",
+    "upperleg01.L", "lowerleg01.L", "foot.L",
+    "upperleg01.R", "lowerleg01.R", "foot.R",
+)  # fmt: skip
+PHENOTYPES: tuple[str, ...] = ("gender", "age", "muscle", "weight", "height", "proportions")
+FULL_TOPOLOGY = "anny"
+COARSE_TOPOLOGY = "notoes_collapse10pc"
+# Mean adult body: neutral gender, young adult, average muscle/weight/height/proportions.
+MEAN_PHENOTYPE: tuple[float, ...] = (0.5, 0.8, 0.5, 0.5, 0.5, 0.5)
+# Rotation (axis-angle) from Anny's frame (Z up, facing -Y) to an upright body facing an
+# OpenCV camera: X -> X, Y -> Z, Z -> -Y.
+UPRIGHT_ORIENT: tuple[float, float, float] = (-np.pi / 2, 0.0, 0.0)
+
+_LOCK = threading.Lock()
+_ANNY_CACHE: dict[tuple, torch.nn.Module] = {}
+
+
+def cache_dir() -> Path:
+    """Where the project keeps its derived data (fitted regressors): $EVERYBODY_CACHE or ~/.cache/everybody."""
+    p = Path(os.environ.get("EVERYBODY_CACHE", Path.home() / ".cache" / "everybody"))
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def _raw_anny(topology: str, local_changes: tuple[str, ...]) -> torch.nn.Module:
+    """One shared float32 ``anny.Anny`` per (topology, local changes); built once per process."""
+    key = (topology, local_changes)
+    with _LOCK:
+        if key not in _ANNY_CACHE:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                import anny
+
+                model = anny.Anny(
+                    topology=topology,
+                    local_changes=list(local_changes) if local_changes else "none",
+                    extrapolate_phenotypes=True,
+                    pose_parameterization="local-ref",
+                )
+            _ANNY_CACHE[key] = model.to(torch.float32).eval().requires_grad_(False)
+        return _ANNY_CACHE[key]
+
+
+def anny_version() -> str:
+    import importlib.metadata
+
+    return importlib.metadata.version("anny")
+
+
+class AnnyBody(BodyModel):
+    """Anny behind the :class:`BodyModel` interface (see the module docstring for conventions)."""
+
+    def __init__(self, topology: str = FULL_TOPOLOGY, local_changes: tuple[str, ...] = ()) -> None:
+        super().__init__()
+        self.topology = topology
+        self.local_changes = tuple(local_changes)
+        raw = _raw_anny(topology, self.local_changes)
+        self._raw = [raw]  # kept out of the module tree: shared, moved with .to() below
+        missing = [n for n in self.local_changes if n not in raw.local_change_labels]
+        if missing:
+            raise ValueError(f"local_changes: unknown Anny local blendshapes {missing}")
+        self.joint_names = list(ANNY_BODY_JOINTS)
+        self.shape_names = list(PHENOTYPES) + list(self.local_changes)
+        self.id = f"anny-{anny_version()}/{topology}"
+        self.register_buffer("joint_index", torch.tensor([raw.bone_labels.index(n) for n in ANNY_BODY_JOINTS]))
+        self.num_bones = len(raw.bone_labels)
+        self.register_buffer("faces", raw.faces.detach().clone().long())
+        vparts = vertex_parts_from_skinning(raw)
+        self.register_buffer("vertex_parts", vparts)
+        self.register_buffer("face_parts", face_parts_from_vertices(self.faces, vparts))
+        self.register_buffer("upright", torch.tensor(UPRIGHT_ORIENT, dtype=torch.float32))
+        self.register_buffer("coco_regressor", self._coco_weights(raw))
+
+    # -- construction helpers -------------------------------------------------------------
+    def _coco_weights(self, raw: torch.nn.Module) -> torch.Tensor:
+        """(17, N) linear COCO-17 regressor: Anny's own on native topologies, fitted otherwise."""
+        if "collapse" not in self.topology:
+            import anny
+
+            kp = anny.KeypointsRegressor.coco(raw)
+            w = torch.zeros(kp.regression_weights.shape[0], raw.template_vertices.shape[0])
+            if getattr(kp, "is_sparse", False):
+                w.scatter_(1, kp.regression_indices.long(), kp.regression_weights.float())
+            else:
+                w = kp.regression_weights.float()
+            return w[:17].contiguous()
+        return fitted_coco_regressor(self.topology, self.local_changes)
+
+    # -- public API -----------------------------------------------------------------------
+    @property
+    def raw(self) -> torch.nn.Module:
+        """The underlying ``anny.Anny`` module (shared; float32)."""
+        return self._raw[0]
+
+    @property
+    def upright_orient(self) -> torch.Tensor:
+        """(3,) axis-angle: Anny frame -> upright body facing an OpenCV camera."""
+        return self.upright
+
+    def _apply(self, fn, recurse=True):  # keep the shared raw Anny on the same device/dtype
+        out = super()._apply(fn, recurse)
+        ref = self.coco_regressor
+        raw = self._raw[0]
+        if raw.template_vertices.device != ref.device or raw.template_vertices.dtype != ref.dtype:
+            self._raw[0] = raw.to(device=ref.device, dtype=ref.dtype)
+        return out
+
+    def mean_shape(self, batch_size: int = 1) -> torch.Tensor:
+        s = torch.zeros(batch_size, self.num_shape, dtype=self.coco_regressor.dtype, device=self.coco_regressor.device)
+        s[:, : len(PHENOTYPES)] = torch.tensor(MEAN_PHENOTYPE, dtype=s.dtype, device=s.device)
+        return s
+
+    def zero_pose(self, batch_size: int = 1) -> torch.Tensor:
+        return torch.zeros(batch_size, self.num_joints, 3, dtype=self.coco_regressor.dtype, device=self.coco_regressor.device)
+
+    def _split_shape(self, shape: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        pheno = shape[:, : len(PHENOTYPES)]
+        local = shape[:, len(PHENOTYPES):] if self.local_changes else None
+        return pheno, local
+
+    def bone_transforms(self, pose: torch.Tensor) -> torch.Tensor:
+        """(B, 22, 3) axis-angle -> (B, num_bones, 4, 4) deltas, identity for the other bones."""
+        b = pose.shape[0]
+        rot = roma.rotvec_to_rotmat(pose)
+        deltas = torch.eye(4, dtype=pose.dtype, device=pose.device).repeat(b, self.num_bones, 1, 1)
+        idx = self.joint_index
+        top = deltas[:, :, :3, :3].index_copy(1, idx, rot)
+        deltas = torch.cat([torch.cat([top, deltas[:, :, :3, 3:]], -1), deltas[:, :, 3:]], -2)
+        return deltas
+
+    def forward(self, pose: torch.Tensor, shape: torch.Tensor, transl: torch.Tensor | None = None) -> BodyOutput:
+        """Posed mesh, COCO-17 joints and rest mesh; see the module docstring for frames and units."""
+        check_inputs(self, pose, shape, transl)
+        pheno, local = self._split_shape(shape)
+        raw = self.raw
+        out = raw(self.bone_transforms(pose), phenotype_kwargs=pheno, local_changes_kwargs=local)
+        verts = out["vertices"]
+        if transl is not None:
+            verts = verts + transl[:, None, :]
+        joints = torch.einsum("kn,bnc->bkc", self.coco_regressor, verts)
+        rest = out["rest_vertices"].expand(verts.shape[0], -1, -1)
+        return BodyOutput(vertices=verts, joints=joints, rest_vertices=rest)
+
+    def rest_vertices(self, shape: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) rest-pose mesh for ``shape`` without skinning (cheap)."""
+        pheno, local = self._split_shape(shape)
+        raw = self.raw
+        _, p, lc, fa = raw.get_tensor_inputs(None, pheno, local, None)
+        coeffs = raw._get_phenotype_blendshape_coefficients(p, lc, fa)
+        return raw.get_rest_vertices(coeffs)
+
+    def full(self) -> AnnyBody:
+        """The same model on the full-resolution ``anny`` topology (shares the Anny data)."""
+        if self.topology == FULL_TOPOLOGY:
+            return self
+        ref = self.coco_regressor
+        return load_anny(topology=FULL_TOPOLOGY, local_changes=self.local_changes, dtype=ref.dtype, device=ref.device)
+
+    def anthropometry(self, shape: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Height (m), waist circumference (m), mass (kg) and BMI of each body, on the full mesh."""
+        full = self.full()
+        import anny
+
+        rest = full.rest_vertices(shape)
+        a = anny.Anthropometry(full.raw)(rest)
+        return {"height_m": a["height"], "waist_m": a["waist_circumference"], "mass_kg": a["mass"], "bmi": a["bmi"]}
+
+    def params_to_json(self, pose: torch.Tensor, shape: torch.Tensor, transl: torch.Tensor | None = None) -> dict:
+        d = super().params_to_json(pose, shape, transl)
+        d["pose_parameterization"] = "anny local-ref, root at origin"
+        return d
+
+
+_MODEL_CACHE: dict[tuple, AnnyBody] = {}
+
+
+def load_anny(
+    topology: str = FULL_TOPOLOGY,
+    local_changes: tuple[str, ...] | list[str] = (),
+    dtype: torch.dtype = torch.float32,
+    device: str | torch.device = "cpu",
+) -> AnnyBody:
+    """The Anny adapter on ``topology`` ("anny" full mesh, or e.g. "notoes_collapse10pc").
+
+    Adapters are cached per (topology, local changes, dtype, device) within a process.
+    """
+    key = (topology, tuple(local_changes), dtype, str(device))
+    if key not in _MODEL_CACHE:
+        _MODEL_CACHE[key] = AnnyBody(topology=topology, local_changes=tuple(local_changes)).to(device=device, dtype=dtype)
+    return _MODEL_CACHE[key]
+
+
+def vertex_parts_from_skinning(raw: torch.nn.Module) -> torch.Tensor:
+    """(N,) part id per vertex: sum of the vertex's skinning weights per part, argmax."""
+    part_of_bone = torch.tensor([bone_to_part(b) for b in raw.bone_labels])
+    w = raw.vertex_bone_weights.detach().float()
+    idx = raw.vertex_bone_indices.detach().long()
+    per_part = torch.zeros(w.shape[0], NUM_PARTS).scatter_add_(1, part_of_bone[idx], w)
+    return per_part.argmax(1)
+
+
+def face_parts_from_vertices(faces: torch.Tensor, vertex_parts: torch.Tensor) -> torch.Tensor:
+    """(F,) part id per face: the majority part of its three vertices (ties -> smallest id)."""
+    return torch.mode(vertex_parts[faces], dim=1).values
+
+
+def fitted_coco_regressor(topology: str, local_changes: tuple[str, ...] = (), n_samples: int = 192) -> torch.Tensor:
+    """(17, N) COCO-17 regressor for a topology Anny has none for, fitted to the full mesh's.
+
+    Bodies with random phenotypes and poses are generated on both topologies; for each
+    keypoint, weights over its 32 nearest coarse vertices (summing to one) are solved by
+    least squares against the full mesh's COCO keypoints. Cached in ``cache_dir()``.
+    """
+    path = cache_dir() / f"coco_regressor_{anny_version()}_{topology}.npy"
+    if path.exists():
+        return torch.from_numpy(np.load(path))
+    full = AnnyBody(FULL_TOPOLOGY, local_changes)
+    coarse_raw = _raw_anny(topology, tuple(local_changes))
+    g = torch.Generator().manual_seed(0)
+    pose = torch.randn(n_samples, len(ANNY_BODY_JOINTS), 3, generator=g) * 0.35
+    pose[:, 0] = 0.0
+    shape = torch.rand(n_samples, full.num_shape, generator=g)
+    with torch.no_grad():
+        target = full(pose, shape).joints  # (S, 17, 3)
+        cverts = coarse_raw(full.bone_transforms(pose), phenotype_kwargs=shape[:, :6])["vertices"]  # (S, M, 3)
+    m = cverts.shape[1]
+    weights = torch.zeros(17, m, dtype=torch.float64)
+    mean_v = cverts.mean(0)
+    mean_t = target.mean(0)
+    for k in range(17):  # 17 tiny solves at build time only
+        nn_idx = torch.cdist(mean_t[k : k + 1], mean_v)[0].topk(32, largest=False).indices
+        a = cverts[:, nn_idx, :].permute(0, 2, 1).reshape(-1, 32).double()  # (S*3, 32)
+        y = target[:, k, :].reshape(-1).double()
+        lam = 1e3  # sum-to-one constraint as a heavy extra row, small ridge for stability
+        a_aug = torch.cat([a, lam * torch.ones(1, 32, dtype=torch.float64), 1e-3 * torch.eye(32, dtype=torch.float64)])
+        y_aug = torch.cat([y, torch.tensor([lam], dtype=torch.float64), torch.zeros(32, dtype=torch.float64)])
+        sol = torch.linalg.lstsq(a_aug, y_aug[:, None]).solution[:, 0]
+        weights[k, nn_idx] = sol
+    w = weights.float()
+    tmp = path.with_suffix(".tmp.npy")
+    np.save(tmp, w.numpy())
+    os.replace(tmp, path)
+    return w
