@@ -26,6 +26,7 @@ Keep estimates inside [0, 1] with the shape prior (``everybody.priors``).
 
 from __future__ import annotations
 
+import copy
 import os
 import threading
 import warnings
@@ -51,10 +52,10 @@ COARSE_TOPOLOGY = "notoes_collapse10pc"
 # Mean adult body: neutral gender, young adult, average muscle/weight/height/proportions.
 MEAN_PHENOTYPE: tuple[float, ...] = (0.5, 0.8, 0.5, 0.5, 0.5, 0.5)
 # Rotation (axis-angle) from Anny's frame (Z up, facing -Y) to an upright body facing an
-# OpenCV camera: X -> X, Y -> Z, Z -> -Y.
-UPRIGHT_ORIENT: tuple[float, float, float] = (-np.pi / 2, 0.0, 0.0)
+# OpenCV camera: X -> X, Y -> Z, Z -> -Y (a quarter turn about X).
+UPRIGHT_ORIENT: tuple[float, float, float] = (np.pi / 2, 0.0, 0.0)
 
-_LOCK = threading.Lock()
+_LOCK = threading.RLock()
 _ANNY_CACHE: dict[tuple, torch.nn.Module] = {}
 
 
@@ -65,11 +66,20 @@ def cache_dir() -> Path:
     return p
 
 
-def _raw_anny(topology: str, local_changes: tuple[str, ...]) -> torch.nn.Module:
-    """One shared float32 ``anny.Anny`` per (topology, local changes); built once per process."""
-    key = (topology, local_changes)
+def _raw_anny(
+    topology: str,
+    local_changes: tuple[str, ...],
+    dtype: torch.dtype = torch.float32,
+    device: str | torch.device = "cpu",
+) -> torch.nn.Module:
+    """One shared ``anny.Anny`` per (topology, local changes, dtype, device), built once per process.
+
+    The float32 CPU instance is built from Anny's cache; other dtypes/devices are copies of it.
+    """
+    key = (topology, local_changes, dtype, str(torch.device(device)))
+    base_key = (topology, local_changes, torch.float32, "cpu")
     with _LOCK:
-        if key not in _ANNY_CACHE:
+        if base_key not in _ANNY_CACHE:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 import anny
@@ -80,7 +90,11 @@ def _raw_anny(topology: str, local_changes: tuple[str, ...]) -> torch.nn.Module:
                     extrapolate_phenotypes=True,
                     pose_parameterization="local-ref",
                 )
-            _ANNY_CACHE[key] = model.to(torch.float32).eval().requires_grad_(False)
+            _ANNY_CACHE[base_key] = model.to(torch.float32).eval().requires_grad_(False)
+        if key not in _ANNY_CACHE:
+            moved = copy.deepcopy(_ANNY_CACHE[base_key]).to(device=device, dtype=dtype)
+            moved.faces = moved.faces.to(device)  # not a registered buffer in Anny
+            _ANNY_CACHE[key] = moved
         return _ANNY_CACHE[key]
 
 
@@ -140,12 +154,10 @@ class AnnyBody(BodyModel):
         """(3,) axis-angle: Anny frame -> upright body facing an OpenCV camera."""
         return self.upright
 
-    def _apply(self, fn, recurse=True):  # keep the shared raw Anny on the same device/dtype
+    def _apply(self, fn, recurse=True):  # follow the buffers' device/dtype with a private Anny copy
         out = super()._apply(fn, recurse)
         ref = self.coco_regressor
-        raw = self._raw[0]
-        if raw.template_vertices.device != ref.device or raw.template_vertices.dtype != ref.dtype:
-            self._raw[0] = raw.to(device=ref.device, dtype=ref.dtype)
+        self._raw[0] = _raw_anny(self.topology, self.local_changes, ref.dtype, ref.device)
         return out
 
     def mean_shape(self, batch_size: int = 1) -> torch.Tensor:
