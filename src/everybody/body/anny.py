@@ -66,6 +66,16 @@ def cache_dir() -> Path:
     return p
 
 
+def _quiet_warp() -> None:
+    """Keep warp's start-up banner off stdout (commands print JSON there)."""
+    try:
+        import warp
+
+        warp.config.log_level = warp.LOG_WARNING
+    except ImportError:
+        pass
+
+
 def _raw_anny(
     topology: str,
     local_changes: tuple[str, ...],
@@ -82,6 +92,7 @@ def _raw_anny(
         if base_key not in _ANNY_CACHE:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
+                _quiet_warp()
                 import anny
 
                 model = anny.Anny(

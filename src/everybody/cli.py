@@ -1,0 +1,188 @@
+"""Command-line interface: thin wrappers around the library (``everybody --help``)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Unbiased human mesh recovery (OMR, SMPLify, EFT).")
+
+
+def _fail(e: Exception) -> None:
+    typer.echo(f"error: {e}", err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def synth(
+    out: Path = typer.Argument(..., help="output dataset directory"),
+    split: str = typer.Option("train", help="train | standard | obese | pool"),
+    n: int = typer.Option(100, help="number of items"),
+    seed: int = typer.Option(0, help="random seed"),
+    size: int = typer.Option(256, help="image size in pixels (square)"),
+    clean: bool = typer.Option(False, "--clean", help="no annotation noise"),
+    kp_jitter: float = typer.Option(None, help="keypoint jitter, fraction of the box size"),
+    kp_drop: float = typer.Option(None, help="probability of dropping a keypoint"),
+    mask_noise: int = typer.Option(None, help="mask boundary noise radius in pixels"),
+    batch: int = typer.Option(32, help="bodies per forward pass"),
+) -> None:
+    """Generate a synthetic dataset with exact ground truth (FORMAT.md layout)."""
+    from dataclasses import fields, replace
+
+    from everybody.data.synth import SynthConfig, generate
+
+    cfg = SynthConfig()
+    names = {f.name for f in fields(SynthConfig)}
+    over = {"image_size": size, "clean": clean, "batch_size": batch}
+    for key, val in {"kp_jitter": kp_jitter, "kp_drop": kp_drop, "mask_noise": mask_noise}.items():
+        if val is not None:
+            over[key] = val
+    cfg = replace(cfg, **{k: v for k, v in over.items() if k in names})
+    try:
+        summary = generate(out, split=split, n=n, seed=seed, config=cfg, progress=True)
+    except (ValueError, OSError) as e:
+        _fail(e)
+    typer.echo(json.dumps(summary, indent=1, default=str))
+
+
+@app.command()
+def train(
+    data: str = typer.Option(..., help="dataset directories, comma-separated"),
+    out: Path = typer.Option(..., help="checkpoint path"),
+    epochs: int = typer.Option(None, help="epochs"),
+    batch: int = typer.Option(None, help="batch size"),
+    lr: float = typer.Option(None, help="learning rate"),
+    seed: int = typer.Option(None, help="random seed"),
+    init: Path = typer.Option(None, help="start from this checkpoint (e.g. the shipped one)"),
+    resume: bool = typer.Option(True, help="resume from OUT if it exists"),
+    device: str = typer.Option("cpu"),
+) -> None:
+    """Train (or retrain) the proxy-input regressor on dataset directories."""
+    from dataclasses import fields, replace
+
+    from everybody.regressor.train import TrainConfig
+    from everybody.regressor.train import train as run_train
+
+    cfg = TrainConfig(data=[d for d in data.split(",") if d], out=str(out))
+    names = {f.name for f in fields(TrainConfig)}
+    over = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed, "device": device, "resume": resume,
+            "init": str(init) if init else None}  # fmt: skip
+    cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None and k in names})
+    try:
+        path = run_train(cfg)
+    except (ValueError, OSError) as e:
+        _fail(e)
+    typer.echo(f"checkpoint: {path}")
+
+
+@app.command()
+def fit(
+    dataset: Path = typer.Argument(..., help="dataset directory"),
+    out: Path = typer.Option(..., help="fit directory to write"),
+    method: str = typer.Option("omr", help="regressor | smplify | smplify-mean | eft | omr"),
+    schedule: str = typer.Option("5P4Q", help="OMR schedule, e.g. 1P1Q, 5P4Q"),
+    shape_loss: bool = typer.Option(True, "--shape-loss/--no-shape-loss", help="use L_shape"),
+    iters: int = typer.Option(None, help="iterations per step (P and Q)"),
+    p_lr: float = typer.Option(None, help="P-step learning rate"),
+    q_lr: float = typer.Option(None, help="Q-step learning rate"),
+    batch: int = typer.Option(32, help="images per batch"),
+    checkpoint: Path = typer.Option(None, help="regressor checkpoint (default: the shipped one)"),
+    device: str = typer.Option("cpu"),
+    viz: bool = typer.Option(False, "--viz", help="write overlay and side-view pictures"),
+    limit: int = typer.Option(None, help="fit only the first N items"),
+) -> None:
+    """Fit a body mesh to every item of a dataset (keypoints + part masks)."""
+    from dataclasses import replace
+
+    from everybody import regressor as reg
+    from everybody.fit.run import METHODS, FitConfig, fit_dataset
+
+    if method not in METHODS:
+        _fail(ValueError(f"--method {method!r}: expected one of {', '.join(METHODS)}"))
+    cfg = FitConfig(method=method, schedule=schedule, shape_loss=shape_loss)
+    if iters is not None:
+        cfg = replace(cfg, p_step=replace(cfg.p_step, iters=iters), q_step=replace(cfg.q_step, iters=iters))
+    if p_lr is not None:
+        cfg = replace(cfg, p_step=replace(cfg.p_step, lr=p_lr))
+    if q_lr is not None:
+        cfg = replace(cfg, q_step=replace(cfg.q_step, lr=q_lr))
+    try:
+        from everybody.fit.omr import parse_schedule
+
+        parse_schedule(schedule)
+        net = reg.load(checkpoint, device=device) if checkpoint else reg.load_default(device=device)
+        summary = fit_dataset(dataset, out, cfg, regressor=net, batch_size=batch, device=device, viz=viz, limit=limit)
+    except (ValueError, OSError) as e:
+        _fail(e)
+    items = summary["items"]
+    failed = [i for i in items if i["status"] != "ok"]
+    typer.echo(f"{len(items) - len(failed)} fitted, {len(failed)} failed -> {out}")
+    for it in failed[:10]:
+        typer.echo(f"  failed {it['stem']}: {it.get('error', '')}")
+
+
+@app.command(name="eval")
+def eval_cmd(
+    fits_dir: Path = typer.Argument(..., help="fit directory"),
+    gt: Path = typer.Option(..., help="dataset directory with gt/ and masks/"),
+    as_json: bool = typer.Option(False, "--json", help="print JSON"),
+    per_item: Path = typer.Option(None, help="write per-item metrics to this CSV"),
+    device: str = typer.Option("cpu"),
+) -> None:
+    """Evaluate fits against ground truth: MPJPE, PA-MPJPE, PVE, PVE-T (+ per part), mIoU, FB/part F1."""
+    from everybody.evaluate import evaluate, format_table, write_per_item_csv
+
+    try:
+        res = evaluate(fits_dir, gt, device=device, progress=not as_json)
+    except (ValueError, OSError) as e:
+        _fail(e)
+    if per_item:
+        write_per_item_csv(res, per_item)
+    typer.echo(json.dumps(res, indent=1) if as_json else format_table(res))
+
+
+@app.command()
+def benchmark(
+    split: str = typer.Option("obese", help="obese | standard"),
+    n: int = typer.Option(100, help="items"),
+    seed: int = typer.Option(1, help="dataset seed (test seeds: 1 obese, 2 standard)"),
+    study: str = typer.Option("methods", help="methods (Table 1) | iterations (Table 3)"),
+    batch: int = typer.Option(32),
+    as_json: bool = typer.Option(False, "--json", help="print JSON"),
+    device: str = typer.Option("cpu"),
+) -> None:
+    """Run all methods from the shipped regressor on a synthetic split and print the paper-style table."""
+    from everybody.benchmark import format_benchmark, run_benchmark
+
+    if study not in ("methods", "iterations"):
+        _fail(ValueError(f"--study {study!r}: expected 'methods' or 'iterations'"))
+    try:
+        res = run_benchmark(split, n, seed, study=study, batch_size=batch, device=device, progress=not as_json)
+    except (ValueError, OSError) as e:
+        _fail(e)
+    typer.echo(json.dumps(res, indent=1) if as_json else format_benchmark(res))
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("demo_out"), help="where pictures and tables go"),
+    n: int = typer.Option(16, help="items per split"),
+) -> None:
+    """Small end-to-end run: obese and standard splits, all methods, tables and pictures."""
+    from everybody.demo import run_demo
+
+    run_demo(out, n)
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

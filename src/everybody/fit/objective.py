@@ -1,0 +1,115 @@
+"""The fitting objective shared by the Q-step (mesh parameters) and the P-step (network weights).
+
+Theta = (pose (B, 22, 3) axis-angle, shape (B, S), transl (B, 3) metres in the dataset
+camera's OpenCV frame). Keypoints are compared in the dataset's pixels; part masks in a
+square crop around the person (``Targets.crop_size`` px) where the soft renderer runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from everybody import losses
+from everybody.body.base import BodyModel
+from everybody.priors import AnnyPosePrior, AnnyShapePrior
+
+
+@dataclass
+class Targets:
+    """2D evidence for a batch of B people.
+
+    keypoints: (B, 17, 3) [x, y, w] image pixels, w > 0 where labelled.
+    K: (B, 3, 3) image intrinsics; K_crop: (B, 3, 3) intrinsics of the mask crop.
+    masks: (B, 6, S, S) part masks in the crop (or (B, 1, S, S) silhouettes), float in {0, 1}.
+    present: (B, 6) parts annotated; has_mask: (B,) whether a mask exists at all.
+    proxy: (B, C, R, R) regressor input; boxes: (B, 3) crop boxes (cx, cy, size) in pixels.
+    """
+
+    keypoints: torch.Tensor
+    K: torch.Tensor
+    boxes: torch.Tensor
+    proxy: torch.Tensor
+    K_crop: torch.Tensor | None = None
+    masks: torch.Tensor | None = None
+    present: torch.Tensor | None = None
+    has_mask: torch.Tensor | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return self.keypoints.shape[0]
+
+    def to(self, device: torch.device | str) -> Targets:
+        kw = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.__dict__.items()}
+        return Targets(**kw)
+
+
+@dataclass
+class LossWeights:
+    """Relative weights of the objective's terms (tuned on a validation seed, see README)."""
+
+    keypoints: float = 1.0
+    shape: float = 300.0
+    pose_prior: float = 30.0
+    shape_prior: float = 10.0
+    theta: float = 1000.0
+    cam_scale: float = 1.0
+
+
+@dataclass
+class RenderSettings:
+    """Soft-renderer settings for L_shape (crop resolution is in ``Targets``)."""
+
+    sigma: float = 1.0  # px^2, SoftRas blur
+    gamma: float = 1e-2  # depth softmax temperature
+
+
+@dataclass
+class Objective:
+    """Evaluates L_2D + priors (+ L_shape) for Theta against ``Targets``; returns per-item terms."""
+
+    body: BodyModel
+    weights: LossWeights = field(default_factory=LossWeights)
+    render: RenderSettings = field(default_factory=RenderSettings)
+    kp_sigma: float = 100.0
+
+    def __post_init__(self) -> None:
+        ref = self.body.faces
+        self.pose_prior = AnnyPosePrior().to(ref.device)
+        self.shape_prior = AnnyShapePrior().to(ref.device)
+
+    def terms(
+        self,
+        pose: torch.Tensor,
+        shape: torch.Tensor,
+        transl: torch.Tensor,
+        targets: Targets,
+        use_shape_loss: bool,
+    ) -> dict[str, torch.Tensor]:
+        """Per-item (B,) unweighted terms: keypoints, pose_prior, shape_prior [, shape]."""
+        from everybody import render
+
+        out = self.body(pose, shape, transl)
+        pix, _ = render.project_perspective(out.joints, targets.K)
+        terms = {
+            "keypoints": losses.keypoint_loss(pix, targets.keypoints, self.kp_sigma),
+            "pose_prior": self.pose_prior(pose),
+            "shape_prior": self.shape_prior(shape),
+        }
+        if use_shape_loss and targets.masks is not None:
+            vpix, vdepth = render.project_perspective(out.vertices, targets.K_crop)
+            size = targets.masks.shape[-2:]
+            soft = render.soft_part_masks(
+                vpix, vdepth, self.body.faces, self.body.face_parts, tuple(size),
+                sigma=self.render.sigma, gamma=self.render.gamma,
+            )  # fmt: skip
+            present = targets.present if targets.masks.shape[1] == 6 else None
+            l_shape = losses.shape_loss(soft, targets.masks, present)
+            terms["shape"] = torch.where(targets.has_mask, l_shape, torch.zeros_like(l_shape))
+        return terms
+
+    def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Weighted sum of the terms present, (B,)."""
+        w = self.weights
+        return sum(getattr(w, k) * v for k, v in terms.items())
