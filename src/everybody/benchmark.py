@@ -64,7 +64,7 @@ def run_benchmark(
     batch_size: int = 32,
     device: str = "cpu",
     base: FitConfig | None = None,
-    out_root: Path | None = None,
+    root: Path | None = None,
     progress: bool = True,
     methods: list[str] | None = None,
 ) -> dict:
@@ -75,7 +75,7 @@ def run_benchmark(
     rows = TABLE1 if study == "methods" else TABLE3
     if methods:
         rows = tuple(r for r in rows if r[0] in methods)
-    data = dataset_dir(split, n, seed, out_root)
+    data = dataset_dir(split, n, seed, root)
     net = reg.load_default(device=device)
     base = base or FitConfig()
     results: dict[str, dict] = {}

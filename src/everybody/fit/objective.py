@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import torch
 
 from everybody import losses
+from everybody.camera import project_camera_points
 from everybody.body.base import BodyModel
 from everybody.priors import AnnyPosePrior, AnnyShapePrior
 
@@ -91,7 +92,7 @@ class Objective:
         from everybody import render
 
         out = self.body(pose, shape, transl)
-        pix, _ = render.project_perspective(out.joints, targets.K)
+        pix = project_camera_points(out.joints, targets.K)
         terms = {
             "keypoints": losses.keypoint_loss(pix, targets.keypoints, self.kp_sigma),
             "pose_prior": self.pose_prior(pose),

@@ -121,7 +121,7 @@ def fit_dataset(
     full = body.full()
     objective = Objective(body, cfg.weights, cfg.render)
     settings = asdict(cfg)
-    writer = FitWriter(out_dir, method=cfg.method, settings=settings)
+    writer = FitWriter(out_dir, method=cfg.method, settings=settings, flush_every=batch_size)
     done = writer.done_stems()
     todo = [i for i in range(len(ds)) if ds.stems[i] not in done][: limit if limit else None]
     from tqdm import tqdm

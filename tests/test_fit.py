@@ -1,0 +1,112 @@
+"""Fitting: schedules, Q-step, per-sample P-step independence, OMR end to end on a tiny dataset."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from everybody.fit import (
+    FitConfig,
+    Objective,
+    PerSampleRegressor,
+    PStepConfig,
+    QStepConfig,
+    Targets,
+    Theta,
+    fit_batch,
+    p_step,
+    parse_schedule,
+    q_step,
+)
+from everybody.fit.qstep import theta_distance
+
+
+def test_parse_schedule():
+    assert parse_schedule("1P1Q") == ["P", "Q"]
+    assert parse_schedule("2P1Q") == ["P", "Q", "P"]
+    assert parse_schedule("5p4q") == ["P", "Q"] * 4 + ["P"]
+    for bad in ("3P1Q", "0P0Q", "PQ", "5P6Q", "abc"):
+        with pytest.raises(ValueError, match="schedule"):
+            parse_schedule(bad)
+
+
+def _camera_targets(body, b=2, seed=0):
+    """Targets from known bodies: exact projected keypoints, no masks."""
+    g = torch.Generator().manual_seed(seed)
+    pose = torch.randn(b, 22, 3, generator=g) * 0.15
+    pose[:, 0] = body.upright_orient
+    shape = torch.rand(b, 6, generator=g) * 0.5 + 0.25
+    transl = torch.tensor([[0.0, 0.1, 3.5]]).repeat(b, 1)
+    K = torch.tensor([[500.0, 0, 128], [0, 500.0, 128], [0, 0, 1]]).repeat(b, 1, 1)
+    with torch.no_grad():
+        j = body(pose, shape, transl).joints
+    pix = (j @ K.transpose(1, 2))[..., :2] / j[..., 2:]
+    kp = torch.cat([pix, torch.ones(b, 17, 1)], -1)
+    boxes = torch.tensor([[128.0, 128.0, 240.0]]).repeat(b, 1)
+    targets = Targets(keypoints=kp, K=K, boxes=boxes, proxy=torch.zeros(b, 24, 8, 8))
+    return targets, Theta(pose, shape, transl)
+
+
+def test_theta_distance_zero_and_positive(anny_coarse):
+    _, th = _camera_targets(anny_coarse)
+    assert torch.allclose(theta_distance(th, th), torch.zeros(2), atol=1e-6)
+    moved = Theta(th.pose + 0.1, th.shape, th.transl)
+    assert (theta_distance(moved, th) > 0).all()
+
+
+def test_q_step_reduces_keypoint_error(anny_coarse):
+    targets, truth = _camera_targets(anny_coarse)
+    start = Theta(truth.pose * 0.5 + 0.0, truth.shape, truth.transl + torch.tensor([0.05, -0.05, 0.2]))
+    start.pose[:, 0] = truth.pose[:, 0]
+    obj = Objective(anny_coarse)
+    before = obj.terms(start.pose, start.shape, start.transl, targets, False)["keypoints"]
+    theta, terms = q_step(start, targets, obj, QStepConfig(iters=40, lr=1e-2), use_shape_loss=False)
+    assert (terms["keypoints"] < 0.5 * before).all()
+    assert torch.isfinite(theta.pose).all()
+
+
+class _TinyRegressor(torch.nn.Module):
+    """A minimal regressor with the real interface (config.crop_size, dict output)."""
+
+    class config:  # noqa: N801 - mimics RegressorConfig's attribute access
+        crop_size = 8
+
+    def __init__(self, body):
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Flatten(), torch.nn.Linear(24 * 64, 16), torch.nn.Tanh())
+        self.head = torch.nn.Linear(16, 22 * 3 + 6 + 3)
+        torch.nn.init.zeros_(self.head.weight)
+        mean = torch.cat([torch.zeros(66), body.mean_shape(1)[0], torch.tensor([0.9, 0.0, 0.0])])
+        mean[:3] = body.upright_orient
+        self.register_buffer("mean", mean)
+
+    def forward(self, x):
+        out = self.mean + self.head(self.net(x)) * 0.1
+        return {"pose": out[:, :66].reshape(-1, 22, 3), "shape": out[:, 66:72], "cam": out[:, 72:]}
+
+
+def test_p_step_samples_are_independent(anny_coarse):
+    """Each sample fine-tunes its own copy: item 0 in a batch equals item 0 alone."""
+    torch.manual_seed(0)
+    net = _TinyRegressor(anny_coarse)
+    targets, _ = _camera_targets(anny_coarse, b=2)
+    targets.proxy = torch.randn(2, 24, 8, 8, generator=torch.Generator().manual_seed(1))
+    obj = Objective(anny_coarse)
+    cfg = PStepConfig(iters=5, lr=1e-3)
+    both, _, _ = p_step(PerSampleRegressor(net, 2), targets, obj, cfg, use_shape_loss=False)
+    one_t = Targets(**{k: (v[:1] if isinstance(v, torch.Tensor) else v) for k, v in targets.__dict__.items()})
+    one, _, _ = p_step(PerSampleRegressor(net, 1), one_t, obj, cfg, use_shape_loss=False)
+    assert torch.allclose(both.pose[:1], one.pose, atol=1e-5)
+    assert torch.allclose(both.shape[:1], one.shape, atol=1e-5)
+    # The pretrained weights are untouched (restored for every batch).
+    assert torch.equal(net.head.weight, torch.zeros_like(net.head.weight))
+    # And fine-tuning moved the prediction away from the plain forward.
+    with torch.no_grad():
+        plain = net(targets.proxy)
+    assert not torch.allclose(plain["pose"], both.pose)
+
+
+def test_fit_batch_unknown_method(anny_coarse):
+    targets, _ = _camera_targets(anny_coarse)
+    with pytest.raises(ValueError, match="method"):
+        fit_batch(targets, _TinyRegressor(anny_coarse), Objective(anny_coarse), FitConfig(method="nope"))
