@@ -1,0 +1,413 @@
+"""Pose priors of the SMPL world, loaded from users' licensed files.
+
+* ``GMMPosePrior``: SMPLify's mixture-of-Gaussians prior (``gmm_08.pkl``: means (M, 69),
+  covars (M, 69, 69), weights (M,)) on the 69-d body pose (SMPL axis-angle without the
+  global orientation), evaluated as SMPLify-X / SPIN's max-mixture negative log-likelihood::
+
+      E(theta) = min_m [ 0.5 (theta - mu_m)^T S_m^-1 (theta - mu_m) - log w_m
+                         + 0.5 D log(2 pi) + 0.5 (log|S_m| - min_k log|S_k|) ]
+
+* ``VPoserDecoder`` / ``VPoserEncoder`` / ``VPoserPrior``: VPoser v2 (Pavlakos et al. 2019,
+  human_body_prior ``V02_05``) with the checkpoint's module names (``decoder_net.*``,
+  ``encoder_net.*``), so a user's ``V02_05_epoch=*.ckpt`` (a PyTorch Lightning checkpoint: a
+  ``state_dict`` with a ``vp_model.`` prefix) loads strictly. The decoder maps a 32-d latent
+  to 21 body-joint rotations (SMPL joints 1..21, i.e. without root and hands) through the 6D
+  representation (same convention as SPIN). The paper's pose prior is the latent norm:
+  L_theta = ||z||^2 with pose = decode(z).
+"""
+
+from __future__ import annotations
+
+import math
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from everybody.body.smpl import matrix_to_axis_angle, rot6d_to_matrix
+
+__all__ = [
+    "PriorFileError",
+    "GMMPosePrior",
+    "VPoserOutput",
+    "VPoserDecoder",
+    "VPoserEncoder",
+    "VPoserPrior",
+    "load_vposer_state_dict",
+]
+
+VPOSER_LATENT_DIM = 32
+VPOSER_NUM_NEURONS = 512
+VPOSER_NUM_JOINTS = 21
+
+
+class PriorFileError(ValueError):
+    """A prior file is missing, unreadable or does not have the expected layout."""
+
+
+# --------------------------------------------------------------------------------------------- pickles
+
+
+class _Stub:
+    """Inert stand-in for a class that is not allow-listed (never imported); keeps its pickled state."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self.args, self.kwargs = args, kwargs
+
+    def __setstate__(self, state: Any) -> None:
+        self.state = state
+
+
+_SAFE_BUILTINS = {"dict", "list", "set", "frozenset", "tuple", "int", "float", "complex", "bool", "str",
+                  "bytes", "bytearray", "slice", "range"}  # fmt: skip
+
+
+def _allowed_global(module: str, name: str) -> bool:
+    if module == "builtins":
+        return name in _SAFE_BUILTINS
+    if module in ("collections",):
+        return name in ("OrderedDict", "defaultdict")
+    if module == "copyreg":
+        return name == "_reconstructor"
+    if module == "_codecs":
+        return name == "encode"
+    if module in ("numpy", "numpy.dtypes"):
+        return name in ("ndarray", "dtype") or name.endswith("DType")
+    if module in ("numpy.core.multiarray", "numpy._core.multiarray"):
+        return name in ("_reconstruct", "scalar")
+    if module == "torch._utils":
+        return name.startswith("_rebuild_")
+    if module == "torch":
+        return (
+            name in ("Size", "device")
+            or name.endswith("Storage")
+            or isinstance(getattr(torch, name, None), torch.dtype)
+        )
+    if module == "torch.nn.parameter":
+        return name == "Parameter"
+    return False
+
+
+class _TolerantUnpickler(pickle.Unpickler):
+    """Unpickler that builds tensors/arrays/containers and replaces every other class by ``_Stub``."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        if module.startswith("numpy.core") and int(np.__version__.split(".")[0]) >= 2:
+            module = "numpy._core" + module[len("numpy.core") :]
+        if _allowed_global(module, name):
+            return super().find_class(module, name)
+        return type(name, (_Stub,), {"__module__": f"stub.{module}"})
+
+
+class _TolerantPickleModule:
+    """A ``pickle_module`` for ``torch.load`` built on ``_TolerantUnpickler``."""
+
+    Unpickler = _TolerantUnpickler
+    load = staticmethod(lambda fh, **kw: _TolerantUnpickler(fh, **kw).load())
+
+
+def _load_checkpoint(path: Path) -> Any:
+    """torch.load with weights_only; if the file holds other objects (Lightning callbacks, omegaconf
+    hyper-parameters...), load again with every such class replaced by an inert stub."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        pass
+    except Exception as exc:  # truncated or foreign files
+        raise PriorFileError(
+            f"{path}: cannot read checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0]})"
+        ) from exc
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False, pickle_module=_TolerantPickleModule)
+    except Exception as exc:
+        raise PriorFileError(
+            f"{path}: cannot read checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0]})"
+        ) from exc
+
+
+# --------------------------------------------------------------------------------------------- GMM
+
+
+class GMMPosePrior(nn.Module):
+    """Max-mixture Gaussian NLL of the SMPL body pose (see the module docstring). Build with ``load``.
+
+    forward(pose) -> (B,) energy; pose (B, 69) or (B, 23, 3) body pose, or a full SMPL pose
+    (B, 72) / (B, 24, 3) whose global orientation (first joint) is dropped.
+    """
+
+    def __init__(
+        self,
+        means: np.ndarray,
+        covars: np.ndarray,
+        weights: np.ndarray,
+        dtype: torch.dtype = torch.float32,
+        source: str = "gmm",
+    ) -> None:
+        super().__init__()
+        means, covars, weights = (np.asarray(a, dtype=np.float64) for a in (means, covars, weights))
+        m = weights.shape[0] if weights.ndim == 1 else -1
+        if means.ndim != 2 or means.shape[0] != m:
+            raise PriorFileError(
+                f"{source}: key 'means' has shape {means.shape}, expected ({m}, D) for {m} weights"
+            )
+        d = means.shape[1]
+        if covars.shape != (m, d, d):
+            raise PriorFileError(f"{source}: key 'covars' has shape {covars.shape}, expected ({m}, {d}, {d})")
+        if not (np.isfinite(means).all() and np.isfinite(covars).all() and np.isfinite(weights).all()):
+            raise PriorFileError(f"{source}: non-finite values in means/covars/weights")
+        if (weights <= 0).any():
+            raise PriorFileError(f"{source}: key 'weights' must be positive")
+        covars = 0.5 * (covars + covars.transpose(0, 2, 1))
+        try:
+            chol = np.linalg.cholesky(covars)
+        except np.linalg.LinAlgError as exc:
+            raise PriorFileError(f"{source}: key 'covars' is not symmetric positive definite") from exc
+        logdet = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(1)
+        precisions = np.linalg.inv(covars)
+        const = -np.log(weights) + 0.5 * d * math.log(2 * math.pi) + 0.5 * (logdet - logdet.min())
+        self.dim = d
+        self.register_buffer("means", torch.as_tensor(means, dtype=dtype))
+        self.register_buffer(
+            "precisions", torch.as_tensor(0.5 * (precisions + precisions.transpose(0, 2, 1)), dtype=dtype)
+        )
+        self.register_buffer("weights", torch.as_tensor(weights, dtype=dtype))
+        self.register_buffer("component_const", torch.as_tensor(const, dtype=dtype))
+
+    @classmethod
+    def load(cls, path: str | Path, dtype: torch.dtype = torch.float32) -> GMMPosePrior:
+        """Read SMPLify's ``gmm_08.pkl`` (a dict; Python-2 pickles are fine) or an ``.npz`` with the same
+        keys; old sklearn ``GMM`` pickles (means_, covars_, weights_) are read without sklearn."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: GMM prior file not found")
+        try:
+            if path.suffix == ".npz":
+                with np.load(path) as z:
+                    raw: Any = {k: z[k] for k in z.files}
+            else:
+                with open(path, "rb") as fh:
+                    raw = _TolerantUnpickler(fh, encoding="latin1").load()
+        except Exception as exc:
+            raise PriorFileError(f"{path}: cannot read GMM prior ({type(exc).__name__}: {exc})") from exc
+        if isinstance(raw, _Stub) and isinstance(getattr(raw, "state", None), dict):  # sklearn GMM object
+            raw = {k.rstrip("_"): v for k, v in raw.state.items()}
+        if not isinstance(raw, dict):
+            raise PriorFileError(
+                f"{path}: expected a dict with means/covars/weights, got {type(raw).__name__}"
+            )
+        for key in ("means", "covars", "weights"):
+            if key not in raw:
+                raise PriorFileError(f"{path}: missing key {key!r}")
+        return cls(raw["means"], raw["covars"], raw["weights"], dtype=dtype, source=str(path))
+
+    def _body_pose(self, pose: torch.Tensor) -> torch.Tensor:
+        flat = pose.reshape(pose.shape[0], -1)
+        if flat.shape[1] == self.dim + 3:
+            flat = flat[:, 3:]
+        if flat.shape[1] != self.dim:
+            raise ValueError(
+                f"pose: expected (B, {self.dim}) body pose or (B, {self.dim + 3}) full pose, "
+                f"got {tuple(pose.shape)}"
+            )
+        return flat
+
+    def component_energies(self, pose: torch.Tensor) -> torch.Tensor:
+        """(B, M) per-component energies; the prior is their minimum."""
+        diff = self._body_pose(pose)[None] - self.means[:, None]  # (M, B, D)
+        quad = ((diff @ self.precisions) * diff).sum(-1)  # (M, B)
+        return 0.5 * quad.T + self.component_const
+
+    def forward(self, pose: torch.Tensor) -> torch.Tensor:
+        return self.component_energies(pose).amin(dim=1)
+
+    def mean_pose(self) -> torch.Tensor:
+        """(D,) weight-averaged mean of the mixture."""
+        return (self.weights / self.weights.sum()) @ self.means
+
+
+# --------------------------------------------------------------------------------------------- VPoser
+
+
+@dataclass
+class VPoserOutput:
+    """rotmat (B, 21, 3, 3) and pose (B, 21, 3) axis-angle of SMPL joints 1..21 (no root, no hands)."""
+
+    rotmat: torch.Tensor
+    pose: torch.Tensor
+
+
+class VPoserDecoder(nn.Module):
+    """VPoser v2 decoder: z (B, 32) -> Linear(32, 512) - LeakyReLU - Dropout(0.1) - Linear(512, 512) -
+    LeakyReLU - Linear(512, 126) -> 21 6D rotations. Parameter names ``decoder_net.{0,3,5}.*``."""
+
+    def __init__(self, latent_dim: int = VPOSER_LATENT_DIM, num_neurons: int = VPOSER_NUM_NEURONS) -> None:
+        super().__init__()
+        self.latent_dim = latent_dim
+        self.decoder_net = nn.Sequential(
+            nn.Linear(latent_dim, num_neurons),
+            nn.LeakyReLU(),
+            nn.Dropout(0.1),
+            nn.Linear(num_neurons, num_neurons),
+            nn.LeakyReLU(),
+            nn.Linear(num_neurons, VPOSER_NUM_JOINTS * 6),
+        )
+
+    def forward(self, z: torch.Tensor) -> VPoserOutput:
+        if z.ndim != 2 or z.shape[1] != self.latent_dim:
+            raise ValueError(f"z: expected (B, {self.latent_dim}), got {tuple(z.shape)}")
+        rotmat = rot6d_to_matrix(self.decoder_net(z).reshape(z.shape[0], VPOSER_NUM_JOINTS, 6))
+        return VPoserOutput(rotmat=rotmat, pose=matrix_to_axis_angle(rotmat))
+
+
+class _NormalHead(nn.Module):
+    """VPoser's ``NormalDistDecoder``: (mu, softplus(logvar)) heads."""
+
+    def __init__(self, num_feat_in: int, latent_dim: int) -> None:
+        super().__init__()
+        self.mu = nn.Linear(num_feat_in, latent_dim)
+        self.logvar = nn.Linear(num_feat_in, latent_dim)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.mu(x), F.softplus(self.logvar(x))
+
+
+class VPoserEncoder(nn.Module):
+    """VPoser v2 encoder: body pose (B, 21, 3) / (B, 63) axis-angle -> (mean, scale) of q(z | pose).
+    Parameter names ``encoder_net.{1,2,4,6,7,8.mu,8.logvar}.*`` (BatchNorm at 1 and 4)."""
+
+    def __init__(self, latent_dim: int = VPOSER_LATENT_DIM, num_neurons: int = VPOSER_NUM_NEURONS) -> None:
+        super().__init__()
+        n_features = VPOSER_NUM_JOINTS * 3
+        self.encoder_net = nn.Sequential(
+            nn.Flatten(1),
+            nn.BatchNorm1d(n_features),
+            nn.Linear(n_features, num_neurons),
+            nn.LeakyReLU(),
+            nn.BatchNorm1d(num_neurons),
+            nn.Dropout(0.1),
+            nn.Linear(num_neurons, num_neurons),
+            nn.Linear(num_neurons, num_neurons),
+            _NormalHead(num_neurons, latent_dim),
+        )
+
+    def forward(self, body_pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if body_pose.reshape(body_pose.shape[0], -1).shape[1] != VPOSER_NUM_JOINTS * 3:
+            raise ValueError(f"body_pose: expected (B, 21, 3) or (B, 63), got {tuple(body_pose.shape)}")
+        return self.encoder_net(body_pose.reshape(body_pose.shape[0], -1))
+
+
+def _check_keys(
+    path: Path, module: nn.Module, state: dict[str, torch.Tensor], prefix: str
+) -> dict[str, torch.Tensor]:
+    """The ``prefix``-ed entries of ``state`` must match ``module`` exactly (names and shapes)."""
+    expected = module.state_dict()
+    sub = {k: v for k, v in state.items() if k.startswith(prefix)}
+    missing = sorted(k for k in expected if k not in sub and not k.endswith("num_batches_tracked"))
+    unexpected = sorted(k for k in sub if k not in expected)
+    wrong = sorted(
+        f"{k} {tuple(sub[k].shape)}!={tuple(expected[k].shape)}"
+        for k in expected
+        if k in sub and sub[k].shape != expected[k].shape
+    )
+    if missing or unexpected or wrong:
+        parts = [f"missing keys {missing[:8]}"] if missing else []
+        parts += [f"unexpected keys {unexpected[:8]}"] if unexpected else []
+        parts += [f"wrong shapes {wrong[:8]}"] if wrong else []
+        raise PriorFileError(
+            f"{path}: VPoser {prefix.rstrip('.')} does not match VPoser v2: " + "; ".join(parts)
+        )
+    return {**expected, **sub}
+
+
+def load_vposer_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
+    """The VPoser tensors of a checkpoint, names relative to the VPoser module (``decoder_net.*`` ...).
+
+    Accepts a Lightning checkpoint (``state_dict`` with ``vp_model.`` prefixed keys), a plain state
+    dict with or without that prefix, or one under a ``model`` key; a "module." prefix is stripped.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: VPoser checkpoint not found")
+    ckpt = _load_checkpoint(path)
+    state = ckpt
+    for key in ("state_dict", "model"):
+        if isinstance(state, dict) and isinstance(state.get(key), dict):
+            state = state[key]
+            break
+    if not isinstance(state, dict):
+        raise PriorFileError(f"{path}: expected a (Lightning) state dict, got {type(state).__name__}")
+    out: dict[str, torch.Tensor] = {}
+    for k, v in state.items():
+        if not isinstance(k, str) or not isinstance(v, torch.Tensor):
+            continue
+        k = k[len("module.") :] if k.startswith("module.") else k
+        if k.startswith("vp_model."):
+            out[k[len("vp_model.") :]] = v
+        elif k.startswith(("decoder_net.", "encoder_net.")):
+            out.setdefault(k, v)
+    if not any(k.startswith("decoder_net.") for k in out):
+        raise PriorFileError(f"{path}: no VPoser 'decoder_net.*' (or 'vp_model.decoder_net.*') tensors found")
+    return out
+
+
+class VPoserPrior(nn.Module):
+    """The paper's VPoser pose prior: L_theta(z) = ||z||^2 (B,), pose = decode(z).
+
+    ``decode(z)`` gives the 21 body rotations; ``smpl_pose(z, global_orient)`` a full (B, 24, 3)
+    SMPL pose with the two hand joints (22, 23) at identity. ``encode(body_pose)`` (the latent mean
+    of q(z | pose), e.g. to start from a regressor's pose) needs the encoder in the checkpoint.
+    """
+
+    def __init__(self, decoder: VPoserDecoder | None = None, encoder: VPoserEncoder | None = None) -> None:
+        super().__init__()
+        self.decoder = decoder if decoder is not None else VPoserDecoder()
+        self.encoder = encoder
+
+    @property
+    def latent_dim(self) -> int:
+        return self.decoder.latent_dim
+
+    @classmethod
+    def load(cls, path: str | Path, with_encoder: bool | None = None) -> VPoserPrior:
+        """Strict load of the decoder (and of the encoder when present, or when ``with_encoder``);
+        other tensors of the checkpoint (body models, optimiser state) are ignored. Eval mode."""
+        path = Path(path)
+        state = load_vposer_state_dict(path)
+        decoder = VPoserDecoder()
+        decoder.load_state_dict(_check_keys(path, decoder, state, "decoder_net."), strict=True)
+        has_encoder = any(k.startswith("encoder_net.") for k in state)
+        encoder = None
+        if with_encoder or (with_encoder is None and has_encoder):
+            encoder = VPoserEncoder()
+            encoder.load_state_dict(_check_keys(path, encoder, state, "encoder_net."), strict=True)
+        return cls(decoder, encoder).eval()
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, 32) latent -> (B,) ||z||^2."""
+        return (z * z).sum(-1)
+
+    def decode(self, z: torch.Tensor) -> VPoserOutput:
+        return self.decoder(z)
+
+    def smpl_pose(self, z: torch.Tensor, global_orient: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 24, 3) SMPL axis-angle pose: [global_orient (default 0), 21 decoded joints, 2 hands at 0]."""
+        body = self.decode(z).pose
+        b = z.shape[0]
+        root = (
+            torch.zeros(b, 1, 3, dtype=body.dtype, device=body.device)
+            if global_orient is None
+            else global_orient.reshape(b, 1, 3)
+        )
+        hands = torch.zeros(b, 2, 3, dtype=body.dtype, device=body.device)
+        return torch.cat([root, body, hands], dim=1)
+
+    def encode(self, body_pose: torch.Tensor) -> torch.Tensor:
+        """(B, 21, 3) / (B, 63) axis-angle of SMPL joints 1..21 -> (B, 32) latent mean."""
+        if self.encoder is None:
+            raise RuntimeError("VPoserPrior.encode: this prior was loaded without the VPoser encoder")
+        return self.encoder(body_pose)[0]
