@@ -1,0 +1,577 @@
+"""Plausible random body poses for Anny's 22 body joints (synthetic world).
+
+Parameterisation
+----------------
+Anny's ``local-ref`` pose is, per joint, a rotation in world-aligned axes of the reference A-pose
+that composes with the parent's (a child's delta acts in its parent's moving frame). Anny frame:
+Z up, the body faces -Y, the subject's left is +X. Measured conventions (rotation +theta about):
+
+* X on the spine, neck and head: forward flexion; on the thigh: extension (so hip flexion is -X);
+  on the shin: knee flexion; on the foot: plantar flexion.
+* Y on the spine: lateral bend to the subject's left; Z: twist.
+
+Poses are sampled as anatomical angles (degrees), clamped to per-joint limits, then turned into
+joint rotations:
+
+* ball joints (shoulder, hip): a target bone direction in the parent's frame, reached from the
+  A-pose direction by the minimal ("swing") rotation, then a twist about the new direction. Arm
+  directions come from either (flexion, abduction) or (elevation from hanging, plane of
+  elevation: 0 sideways, 90 forward); leg directions from (flexion, abduction).
+* hinge joints: elbow flexion about the axis normal to upper arm and forearm in the A-pose
+  (relative to the A-pose's own ~40 degree flexion), knee flexion about X, plus small forearm
+  pronation, wrist flexion/deviation, ankle flexion/inversion.
+* spine (5 joints) and neck/head: flexion, lateral bend and twist spread over the joints.
+* right-side joints use the left side's construction mirrored through the sagittal plane
+  (rotation vector (x, y, z) -> (x, -y, -z)); the A-pose is left/right symmetric.
+
+Families (``PoseConfig.family_weights``, order ``FAMILIES``): standing, walking (hip/knee/arm swing
+driven by one gait phase, arms opposite to legs), sitting (hips and knees about 90 degrees, hands
+often on the lap), arms raised (one or both arms elevated 90-175 degrees), bending (pelvis pitched
+forward with the legs kept near vertical, spine flexed, arms hanging). Left and right limbs are
+correlated within a family (shared bases plus per-side deviations, mirrored gait phases, optional
+symmetric arms). The root rotation is ``upright_orient`` composed with the pelvis tilt: the body
+stands upright facing an OpenCV camera, so a view rotation (``view_rotation``: yaw about the
+vertical camera axis, then mild pitch and roll) composes on the left: ``R_root = R_view R_root``.
+
+Self-intersection
+-----------------
+``PoseSampler.self_intersecting`` rejects gross interpenetration on the posed mesh: query points
+(forearm + hand vertices of each arm, shin + foot vertices of each leg, subsampled to 115-160
+each) are tested against target vertices (half the torso's and a quarter of both legs' vertices
+for arms, half of the other leg's for legs). A query point
+penetrates when, for its nearest target vertex t with outward vertex normal n, (q - t) . n <
+-``penetration_tol_m`` (default 2 cm inside). A body with ``min_penetrating_points`` or more
+penetrating points is rejected; ``sample_poses`` redraws rejected bodies (each from its own random
+stream) for up to ``max_rounds`` rounds, then falls back to a conservative standing pose.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import roma
+import torch
+from torch import Tensor
+
+from everybody.body.base import BodyOutput
+
+__all__ = [
+    "FAMILIES",
+    "NUM_POSE_UNIFORMS",
+    "NUM_VIEW_UNIFORMS",
+    "PoseConfig",
+    "PoseSampler",
+    "view_rotation",
+    "sample_view",
+    "apply_view",
+    "sample_poses",
+]
+
+FAMILIES: tuple[str, ...] = ("standing", "walking", "sitting", "arms_raised", "bending")
+NUM_POSE_UNIFORMS = 160  # uniforms consumed per candidate pose (fixed layout, see _Cursor)
+NUM_VIEW_UNIFORMS = 3
+_DEG = math.pi / 180.0
+
+Draw = Callable[[Tensor, tuple[int, ...]], Tensor]
+
+
+@dataclass
+class PoseConfig:
+    """Pose and view distribution. Angles in degrees, lengths in metres."""
+
+    family_weights: tuple[float, ...] = (0.3, 0.25, 0.15, 0.15, 0.15)  # FAMILIES order
+    yaw_range: tuple[float, float] = (-180.0, 180.0)  # about the camera's vertical axis
+    pitch_max: float = 15.0  # |pitch| (about camera x) uniform up to this
+    roll_max: float = 8.0  # |roll| (about camera z) uniform up to this
+    penetration_tol_m: float = 0.02
+    min_penetrating_points: int = 2
+    max_rounds: int = 8
+
+    def __post_init__(self) -> None:
+        w = tuple(float(x) for x in self.family_weights)
+        if len(w) != len(FAMILIES) or min(w) < 0 or sum(w) <= 0:
+            raise ValueError(
+                f"PoseConfig.family_weights: expected {len(FAMILIES)} non-negative weights "
+                f"({', '.join(FAMILIES)}) with a positive sum, got {self.family_weights}"
+            )
+        if self.yaw_range[0] > self.yaw_range[1]:
+            raise ValueError(f"PoseConfig.yaw_range: expected lo <= hi, got {self.yaw_range}")
+        if not (0 <= self.pitch_max <= 90 and 0 <= self.roll_max <= 90):
+            raise ValueError(
+                f"PoseConfig.pitch_max/roll_max: expected 0..90, got {self.pitch_max}, {self.roll_max}"
+            )
+        if self.penetration_tol_m < 0:
+            raise ValueError(f"PoseConfig.penetration_tol_m: expected >= 0, got {self.penetration_tol_m}")
+        if self.max_rounds < 1 or self.min_penetrating_points < 1:
+            raise ValueError("PoseConfig.max_rounds and min_penetrating_points must be >= 1")
+
+
+# Anatomical limits (degrees), applied after every family.
+LIMITS: dict[str, tuple[float, float]] = {
+    "hip_flex": (-30.0, 130.0),
+    "hip_abd": (-25.0, 60.0),
+    "hip_twist": (-35.0, 35.0),
+    "knee": (0.0, 150.0),
+    "ankle_flex": (-25.0, 45.0),
+    "ankle_inv": (-15.0, 15.0),
+    "arm_elev": (0.0, 178.0),
+    "arm_plane": (-180.0, 140.0),
+    "arm_twist": (-50.0, 50.0),
+    "elbow": (0.0, 150.0),
+    "forearm_twist": (-40.0, 40.0),
+    "wrist_flex": (-60.0, 60.0),
+    "wrist_dev": (-20.0, 25.0),
+    "clav_elev": (-5.0, 25.0),
+    "clav_prot": (-15.0, 15.0),
+    "spine_flex": (-30.0, 60.0),
+    "spine_lat": (-30.0, 30.0),
+    "spine_twist": (-40.0, 40.0),
+    "neck_flex": (-40.0, 45.0),
+    "neck_lat": (-30.0, 30.0),
+    "neck_twist": (-60.0, 60.0),
+    "pelvis_pitch": (-20.0, 85.0),
+    "pelvis_roll": (-10.0, 10.0),
+}
+
+_SPINE_WEIGHTS = (0.1, 0.2, 0.25, 0.25, 0.2)  # spine05 .. spine01
+
+
+class _Cursor:
+    """Hands out columns of a (B, NUM_POSE_UNIFORMS) uniform block in a fixed order."""
+
+    def __init__(self, u: Tensor) -> None:
+        self.u = u
+        self.i = 0
+
+    def take(self) -> Tensor:
+        if self.i >= self.u.shape[1]:
+            raise RuntimeError("pose sampler: NUM_POSE_UNIFORMS too small for the layout")
+        col = self.u[:, self.i]
+        self.i += 1
+        return col
+
+    def U(self, lo: float, hi: float) -> Tensor:
+        return lo + (hi - lo) * self.take()
+
+
+def _dir_flex_abd(flex: Tensor, abd: Tensor) -> Tensor:
+    """Left-canonical limb direction from flexion (forward, -Y) and abduction (outward, +X), degrees."""
+    f, a = flex * _DEG, abd * _DEG
+    return torch.stack([torch.sin(a), -torch.sin(f) * torch.cos(a), -torch.cos(f) * torch.cos(a)], -1)
+
+
+def _dir_elev_plane(elev: Tensor, plane: Tensor) -> Tensor:
+    """Left-canonical arm direction: elevation from hanging down, plane 0 = sideways, 90 = forward."""
+    e, p = elev * _DEG, plane * _DEG
+    return torch.stack([torch.sin(e) * torch.cos(p), -torch.sin(e) * torch.sin(p), -torch.cos(e)], -1)
+
+
+def _elev_plane_of(d: Tensor) -> tuple[Tensor, Tensor]:
+    elev = torch.rad2deg(torch.acos((-d[:, 2]).clamp(-1, 1)))
+    plane = torch.rad2deg(torch.atan2(-d[:, 1], d[:, 0]))
+    return elev, plane
+
+
+def _swing(a: Tensor, b: Tensor) -> Tensor:
+    """(B, 3) rotation vectors of the minimal rotations taking unit a to unit b."""
+    c = torch.linalg.cross(a.expand_as(b), b, dim=-1)
+    s = c.norm(dim=-1, keepdim=True)
+    cos = (a * b).sum(-1, keepdim=True)
+    ang = torch.atan2(s, cos)
+    return c / s.clamp_min(1e-9) * ang
+
+
+def _compose(*rotvecs: Tensor) -> Tensor:
+    """Rotation vector of R_1 R_2 ... R_k (applied right to left)."""
+    R = roma.rotvec_to_rotmat(rotvecs[0])
+    for r in rotvecs[1:]:
+        R = R @ roma.rotvec_to_rotmat(r)
+    return roma.rotmat_to_rotvec(R)
+
+
+def _mirror(rv: Tensor) -> Tensor:
+    """Mirror a rotation vector through the sagittal (x = 0) plane."""
+    return rv * rv.new_tensor([1.0, -1.0, -1.0])
+
+
+class PoseSampler:
+    """Turns uniforms into plausible Anny poses (B, 22, 3); see the module docstring."""
+
+    def __init__(self, model: torch.nn.Module, config: PoseConfig | None = None) -> None:
+        self.config = config or PoseConfig()
+        self.model = model
+        names = list(model.joint_names)
+        self.jidx = {n: i for i, n in enumerate(names)}
+        need = ["root", "spine05", "spine01", "neck01", "head", "clavicle.L", "upperarm01.L", "lowerarm01.L",
+                "wrist.L", "upperleg01.L", "lowerleg01.L", "foot.L", "foot.R"]  # fmt: skip
+        missing = [n for n in need if n not in self.jidx]
+        if missing or len(names) != 22:
+            raise ValueError(f"model.joint_names: expected Anny's 22 body joints, missing {missing}")
+        dtype = model.upright_orient.dtype
+        self.dtype = dtype
+        w = torch.tensor(self.config.family_weights, dtype=torch.float64)
+        self._family_cdf = (w.cumsum(0) / w.sum()).to(dtype)
+        self._reference_directions()
+        self._intersection_sets()
+
+    # -- model-derived constants ---------------------------------------------------------------
+    def _reference_directions(self) -> None:
+        """Left-side bone directions of the mean body in the zero (A-) pose, Anny frame."""
+        m = self.model
+        raw = m.raw
+        labels = list(raw.bone_labels)
+        with torch.no_grad():
+            out = raw(m.bone_transforms(m.zero_pose(1)), phenotype_kwargs=m.mean_shape(1)[:, :6])
+        heads = out["bone_poses"][0, :, :3, 3].to(self.dtype)
+
+        def d(a: str, b: str) -> Tensor:
+            v = heads[labels.index(b)] - heads[labels.index(a)]
+            return v / v.norm()
+
+        self.d_upperarm = d("upperarm01.L", "lowerarm01.L")
+        self.d_forearm = d("lowerarm01.L", "wrist.L")
+        self.d_thigh = d("upperleg01.L", "lowerleg01.L")
+        self.d_shin = d("lowerleg01.L", "foot.L")
+        n = torch.linalg.cross(self.d_upperarm, self.d_forearm, dim=-1)
+        self.elbow_axis = n / n.norm()
+        self.wrist_dev_axis = torch.linalg.cross(self.d_forearm, self.elbow_axis, dim=-1)
+        self.elbow_ref = torch.rad2deg(torch.acos((self.d_upperarm @ self.d_forearm).clamp(-1, 1)))
+        # knee flexion of the A-pose: signed angle of the shin behind the thigh, about +X
+        t, s = self.d_thigh, self.d_shin
+        self.knee_ref = torch.rad2deg(torch.atan2(s[1], -s[2]) - torch.atan2(t[1], -t[2]))
+
+    def _intersection_sets(self) -> None:
+        m = self.model
+        raw = m.raw
+        labels = list(raw.bone_labels)
+        w = raw.vertex_bone_weights.detach()
+        idx = raw.vertex_bone_indices.detach().long()
+        dominant = idx.gather(1, w.argmax(1, keepdim=True))[:, 0]
+        names = [labels[i] for i in dominant.tolist()]
+
+        def query(side: str, keys: tuple[str, ...], stride: int) -> Tensor:
+            sel = [i for i, nm in enumerate(names) if nm.endswith("." + side) and any(k in nm for k in keys)]
+            return torch.tensor(sel[::stride], dtype=torch.long)
+
+        arm_keys = ("lowerarm", "wrist", "finger", "metacarpal")
+        leg_keys = ("lowerleg", "foot", "toe")
+        parts = m.vertex_parts
+        torso = torch.nonzero(parts == 1)[:, 0]
+        leg_l = torch.nonzero(parts == 4)[:, 0]
+        leg_r = torch.nonzero(parts == 5)[:, 0]
+        arm_targets = torch.cat([torso[::2], leg_l[::4], leg_r[::4]])
+        self._tests = [
+            (query("L", arm_keys, 16), arm_targets),
+            (query("R", arm_keys, 16), arm_targets),
+            (query("L", leg_keys, 8), leg_r[::2]),
+            (query("R", leg_keys, 8), leg_l[::2]),
+        ]
+
+    # -- sampling ----------------------------------------------------------------------------
+    def family_of(self, u: Tensor) -> Tensor:
+        """Family index (B,) of uniforms (B,): inverse CDF of ``family_weights``."""
+        return torch.searchsorted(self._family_cdf, u.contiguous(), right=True).clamp_max(len(FAMILIES) - 1)
+
+    def from_uniforms(self, u: Tensor, safe: bool = False) -> tuple[Tensor, Tensor]:
+        """(B, NUM_POSE_UNIFORMS) uniforms -> (pose (B, 22, 3) upright facing the camera, family (B,)).
+
+        ``safe=True`` gives the conservative fallback (standing, arms away from the body); its family
+        index is -1.
+        """
+        if u.ndim != 2 or u.shape[1] != NUM_POSE_UNIFORMS:
+            raise ValueError(f"u: expected (B, {NUM_POSE_UNIFORMS}) uniforms, got {tuple(u.shape)}")
+        u = u.to(self.dtype)
+        cur = _Cursor(u)
+        fam = self.family_of(cur.take())
+        base = self._common(cur)
+        fams = [
+            self._standing(cur),
+            self._walking(cur),
+            self._sitting(cur),
+            self._arms_raised(cur),
+            self._bending(cur),
+        ]
+        if safe:
+            params = self._safe(cur, base)
+            fam = torch.full_like(fam, -1)
+        else:
+            params = {}
+            for key in base:
+                val = base[key]
+                for k, fp in enumerate(fams):
+                    if key in fp:
+                        sel = (fam == k).view(-1, *([1] * (val.ndim - 1)))
+                        val = torch.where(sel, fp[key], val)
+                params[key] = val
+        return self._to_pose(params), fam
+
+    def _common(self, c: _Cursor) -> dict[str, Tensor]:
+        p: dict[str, Tensor] = {
+            "spine_flex": c.U(-8, 15), "spine_lat": c.U(-8, 8), "spine_twist": c.U(-15, 15),
+            "neck_flex": c.U(-15, 20), "neck_lat": c.U(-10, 10), "neck_twist": c.U(-45, 45),
+            "pelvis_pitch": c.U(-5, 5), "pelvis_roll": c.U(-4, 4),
+        }  # fmt: skip
+        for s in "LR":
+            p[f"clav_elev_{s}"] = c.U(-3, 8)
+            p[f"clav_prot_{s}"] = c.U(-8, 8)
+            p[f"arm_twist_{s}"] = c.U(-35, 35)
+            p[f"elbow_{s}"] = c.U(5, 70)
+            p[f"forearm_twist_{s}"] = c.U(-30, 30)
+            p[f"wrist_flex_{s}"] = c.U(-35, 35)
+            p[f"wrist_dev_{s}"] = c.U(-12, 15)
+            p[f"hip_twist_{s}"] = c.U(-15, 15)
+            p[f"ankle_flex_{s}"] = c.U(-10, 15)
+            p[f"ankle_inv_{s}"] = c.U(-8, 8)
+        legs, arms = self._standing_legs(c), self._standing_arms(c)
+        p.update(legs)
+        p.update(arms)
+        return p
+
+    def _standing_legs(self, c: _Cursor) -> dict[str, Tensor]:
+        base = c.U(-5, 12)
+        p = {}
+        for s in "LR":
+            p[f"hip_flex_{s}"] = base + c.U(-8, 8)
+            p[f"hip_abd_{s}"] = c.U(-3, 15)
+            p[f"knee_{s}"] = c.U(0, 20) + 0.5 * p[f"hip_flex_{s}"].clamp_min(0)
+        return p
+
+    def _standing_arms(self, c: _Cursor) -> dict[str, Tensor]:
+        sym = c.take() < 0.5
+        fl, ab = c.U(-25, 45), c.U(5, 45)
+        fr, ar = c.U(-25, 45), c.U(5, 45)
+        fr = torch.where(sym, fl + c.U(-5, 5), fr)
+        ar = torch.where(sym, ab + c.U(-5, 5), ar)
+        return {"arm_dir_L": _dir_flex_abd(fl, ab), "arm_dir_R": _dir_flex_abd(fr, ar)}
+
+    def _standing(self, c: _Cursor) -> dict[str, Tensor]:
+        return {}  # the common parameters are the standing family
+
+    def _walking(self, c: _Cursor) -> dict[str, Tensor]:
+        phase = c.U(0, 2 * math.pi)
+        amp = c.U(15, 35)
+        knee_amp = c.U(15, 50)
+        arm_gain = c.U(0.4, 1.0)
+        p: dict[str, Tensor] = {
+            "spine_flex": c.U(0, 10),
+            "spine_twist": c.U(-5, 5) - 0.2 * amp * torch.sin(phase),
+        }
+        for s, sign in (("L", 1.0), ("R", -1.0)):
+            sw = sign * torch.sin(phase)
+            p[f"hip_flex_{s}"] = 5 + amp * sw
+            p[f"hip_abd_{s}"] = c.U(0, 8)
+            leg_phase = phase + (1.2 if s == "L" else 1.2 + math.pi)
+            p[f"knee_{s}"] = 5 + knee_amp * (0.5 + 0.5 * torch.sin(leg_phase))
+            p[f"arm_dir_{s}"] = _dir_flex_abd(5 - arm_gain * amp * sw, c.U(5, 20))
+            p[f"elbow_{s}"] = c.U(10, 50)
+        return p
+
+    def _sitting(self, c: _Cursor) -> dict[str, Tensor]:
+        hip, knee = c.U(70, 105), c.U(60, 110)
+        lap = c.take() < 0.5
+        p: dict[str, Tensor] = {"spine_flex": c.U(-10, 25), "pelvis_pitch": c.U(-15, 5)}
+        for s in "LR":
+            p[f"hip_flex_{s}"] = hip + c.U(-10, 10)
+            p[f"hip_abd_{s}"] = c.U(0, 25)
+            p[f"knee_{s}"] = knee + c.U(-15, 15)
+            p[f"ankle_flex_{s}"] = c.U(-10, 20)
+            lap_dir = _dir_flex_abd(c.U(20, 60), c.U(5, 25))
+            free_dir = _dir_flex_abd(c.U(-20, 45), c.U(5, 45))
+            p[f"arm_dir_{s}"] = torch.where(lap[:, None], lap_dir, free_dir)
+            p[f"elbow_{s}"] = torch.where(lap, c.U(30, 90), c.U(5, 70))
+        return p
+
+    def _arms_raised(self, c: _Cursor) -> dict[str, Tensor]:
+        which = c.take()
+        raise_l = (which < 0.75)[:, None]
+        raise_r = ((which < 0.5) | (which >= 0.75))[:, None]
+        p: dict[str, Tensor] = {}
+        rest = self._standing_arms(c)
+        for s, flag in (("L", raise_l), ("R", raise_r)):
+            up = _dir_elev_plane(c.U(90, 175), c.U(-20, 100))
+            p[f"arm_dir_{s}"] = torch.where(flag, up, rest[f"arm_dir_{s}"])
+            p[f"elbow_{s}"] = torch.where(flag[:, 0], c.U(0, 110), c.U(5, 70))
+            p[f"arm_twist_{s}"] = c.U(-40, 40)
+        return p
+
+    def _bending(self, c: _Cursor) -> dict[str, Tensor]:
+        pitch = c.U(20, 75)
+        spine = c.U(0, 35)
+        hip, knee = pitch + c.U(-10, 20), c.U(0, 35)
+        hang = (pitch + spine) * c.U(0.7, 1.05)
+        p: dict[str, Tensor] = {"pelvis_pitch": pitch, "spine_flex": spine, "neck_flex": c.U(-35, 5)}
+        for s in "LR":
+            p[f"hip_flex_{s}"] = hip + c.U(-5, 5)
+            p[f"hip_abd_{s}"] = c.U(0, 12)
+            p[f"knee_{s}"] = knee + c.U(-5, 5)
+            p[f"arm_dir_{s}"] = _dir_flex_abd(hang + c.U(-10, 10), c.U(0, 20))
+            p[f"elbow_{s}"] = c.U(5, 50)
+        return p
+
+    def _safe(self, c: _Cursor, base: dict[str, Tensor]) -> dict[str, Tensor]:
+        p = {k: v for k, v in base.items()}
+        for s in "LR":
+            p[f"arm_dir_{s}"] = _dir_flex_abd(c.U(-5, 10), c.U(35, 50))
+            p[f"elbow_{s}"] = c.U(5, 20)
+            p[f"hip_flex_{s}"] = c.U(-3, 8)
+            p[f"hip_abd_{s}"] = c.U(3, 8)
+            p[f"knee_{s}"] = c.U(0, 10)
+        return p
+
+    # -- anatomical angles -> axis-angle -------------------------------------------------------
+    def _to_pose(self, p: dict[str, Tensor]) -> Tensor:
+        def lim(key: str, side: str = "") -> Tensor:
+            lo, hi = LIMITS[key]
+            return p[f"{key}_{side}" if side else key].clamp(lo, hi) * _DEG
+
+        B = p["spine_flex"].shape[0]
+        dt = self.dtype
+        pose = torch.zeros(B, 22, 3, dtype=dt)
+        J = self.jidx
+        ex = torch.tensor([1.0, 0.0, 0.0], dtype=dt)
+        ey = torch.tensor([0.0, 1.0, 0.0], dtype=dt)
+        ez = torch.tensor([0.0, 0.0, 1.0], dtype=dt)
+
+        # pelvis: upright, facing the camera, tilted forward by pelvis_pitch
+        pelvis = _compose(lim("pelvis_pitch")[:, None] * ex, lim("pelvis_roll")[:, None] * ey)
+        up = self.model.upright_orient.to(dt).expand(B, 3)
+        pose[:, J["root"]] = _compose(up, pelvis)
+        spine = torch.stack([lim("spine_flex"), lim("spine_lat"), lim("spine_twist")], -1)
+        for k, name in enumerate(("spine05", "spine04", "spine03", "spine02", "spine01")):
+            pose[:, J[name]] = spine * _SPINE_WEIGHTS[k]
+        neck = torch.stack([lim("neck_flex"), lim("neck_lat"), lim("neck_twist")], -1)
+        pose[:, J["neck01"]] = neck * neck.new_tensor([0.5, 0.5, 0.4])
+        pose[:, J["head"]] = neck * neck.new_tensor([0.5, 0.5, 0.6])
+
+        for s in "LR":
+            d = p[f"arm_dir_{s}"]
+            d = d / d.norm(dim=-1, keepdim=True)
+            elev, plane = _elev_plane_of(d)
+            # shoulder limits: extension (arm behind the body) at most 70 degrees, horizontal
+            # adduction across the chest at most 140 degrees once the arm is raised
+            elev = torch.where(plane < -30, elev.clamp(max=70), elev.clamp(max=LIMITS["arm_elev"][1]))
+            plane = torch.where(elev > 30, plane.clamp(max=LIMITS["arm_plane"][1]), plane)
+            d = _dir_elev_plane(elev, plane)
+            clav_elev = lim("clav_elev", s) + 0.2 * (elev - 80).clamp_min(0) * _DEG
+            clav = torch.stack([torch.zeros_like(clav_elev), -clav_elev, -lim("clav_prot", s)], -1)
+            # the upper arm's delta acts in the clavicle's frame: aim there so the arm reaches d
+            d = (roma.rotvec_to_rotmat(clav).transpose(-1, -2) @ d[..., None])[..., 0]
+            upper = _compose(d * lim("arm_twist", s)[:, None], _swing(self.d_upperarm, d))
+            elbow = _compose(
+                self.elbow_axis * (lim("elbow", s) - self.elbow_ref * _DEG)[:, None],
+                self.d_forearm * lim("forearm_twist", s)[:, None],
+            )
+            wrist = _compose(
+                self.elbow_axis * lim("wrist_flex", s)[:, None],
+                self.wrist_dev_axis * lim("wrist_dev", s)[:, None],
+            )
+            thigh = _dir_flex_abd(lim("hip_flex", s) / _DEG, lim("hip_abd", s) / _DEG)
+            hip = _compose(thigh * lim("hip_twist", s)[:, None], _swing(self.d_thigh, thigh))
+            knee = ex * (lim("knee", s) - self.knee_ref * _DEG)[:, None]
+            ankle = _compose(ex * lim("ankle_flex", s)[:, None], ez * lim("ankle_inv", s)[:, None])
+            rots = {
+                "clavicle": clav, "upperarm01": upper, "lowerarm01": elbow, "wrist": wrist,
+                "upperleg01": hip, "lowerleg01": knee, "foot": ankle,
+            }  # fmt: skip
+            for name, rv in rots.items():
+                pose[:, J[f"{name}.{s}"]] = rv if s == "L" else _mirror(rv)
+        return pose
+
+    # -- self-intersection ---------------------------------------------------------------------
+    def self_intersecting(self, vertices: Tensor, normals: Tensor | None = None) -> Tensor:
+        """(B, N, 3) posed full mesh -> (B,) bool: gross interpenetration (module docstring)."""
+        from everybody.data.shading import vertex_normals
+
+        if normals is None:
+            normals = vertex_normals(vertices, self.model.faces)
+        tol = self.config.penetration_tol_m
+        count = torch.zeros(vertices.shape[0], dtype=torch.long)
+        for q_idx, t_idx in self._tests:
+            q = vertices[:, q_idx]
+            t = vertices[:, t_idx]
+            n = normals[:, t_idx]
+            nn = torch.cdist(q, t).argmin(-1)  # (B, Q)
+            tt = t.gather(1, nn[..., None].expand(-1, -1, 3))
+            tn = n.gather(1, nn[..., None].expand(-1, -1, 3))
+            depth = -((q - tt) * tn).sum(-1)
+            count += (depth > tol).sum(-1)
+        return count >= self.config.min_penetrating_points
+
+
+def view_rotation(yaw: Tensor, pitch: Tensor, roll: Tensor) -> Tensor:
+    """(B,) radians -> (B, 3, 3) camera-frame rotation R = R_z(roll) R_x(pitch) R_y(yaw).
+
+    OpenCV camera axes: yaw turns the upright body about the vertical (y, down) axis, pitch tilts it
+    about x (towards / away from the camera), roll about the optical axis z.
+    """
+    z = torch.zeros_like(yaw)
+    ry = roma.rotvec_to_rotmat(torch.stack([z, yaw, z], -1))
+    rx = roma.rotvec_to_rotmat(torch.stack([pitch, z, z], -1))
+    rz = roma.rotvec_to_rotmat(torch.stack([z, z, roll], -1))
+    return rz @ rx @ ry
+
+
+def sample_view(u: Tensor, config: PoseConfig) -> tuple[Tensor, Tensor]:
+    """(B, 3) uniforms -> (R (B, 3, 3), angles (B, 3) yaw, pitch, roll in degrees)."""
+    yaw = config.yaw_range[0] + (config.yaw_range[1] - config.yaw_range[0]) * u[:, 0]
+    pitch = config.pitch_max * (2 * u[:, 1] - 1)
+    roll = config.roll_max * (2 * u[:, 2] - 1)
+    ang = torch.stack([yaw, pitch, roll], -1)
+    return view_rotation(yaw * _DEG, pitch * _DEG, roll * _DEG), ang
+
+
+def apply_view(pose: Tensor, R: Tensor) -> Tensor:
+    """Compose a camera-frame rotation (B, 3, 3) onto the root: R_root <- R R_root."""
+    out = pose.clone()
+    out[:, 0] = roma.rotmat_to_rotvec(R @ roma.rotvec_to_rotmat(pose[:, 0]))
+    return out
+
+
+def sample_poses(
+    sampler: PoseSampler, shape: Tensor, view: Tensor, draw: Draw
+) -> tuple[Tensor, Tensor, BodyOutput, Tensor, Tensor]:
+    """Sample one non-self-intersecting pose per body.
+
+    shape (B, S), view (B, 3, 3) camera-frame rotations; ``draw(idx, (NUM_POSE_UNIFORMS,))`` gives
+    the candidate uniforms of items ``idx``. Returns (pose (B, 22, 3) with the view composed, family
+    (B,) (-1 = fallback), the model output of the accepted poses (no translation), rounds (B,),
+    vertex normals (B, N, 3) of the accepted meshes).
+    """
+    from everybody.data.shading import vertex_normals
+
+    model = sampler.model
+    B = shape.shape[0]
+    pose = torch.zeros(B, 22, 3, dtype=sampler.dtype)
+    family = torch.zeros(B, dtype=torch.long)
+    rounds = torch.zeros(B, dtype=torch.long)
+    verts = joints = rest = None
+    pending = torch.arange(B)
+    R = sampler.config.max_rounds
+    for r in range(R + 1):
+        if pending.numel() == 0:
+            break
+        u = draw(pending, (NUM_POSE_UNIFORMS,))
+        cand, fam = sampler.from_uniforms(u, safe=(r == R))
+        cand = apply_view(cand, view[pending])
+        with torch.no_grad():
+            out = model(cand, shape[pending])
+        nrm = vertex_normals(out.vertices, model.faces)
+        ok = (
+            torch.ones(pending.numel(), dtype=torch.bool)
+            if r == R
+            else ~sampler.self_intersecting(out.vertices, nrm)
+        )
+        if verts is None:
+            verts = torch.zeros(B, *out.vertices.shape[1:], dtype=out.vertices.dtype)
+            normals = torch.zeros_like(verts)
+            joints = torch.zeros(B, *out.joints.shape[1:], dtype=out.joints.dtype)
+            rest = torch.zeros(B, *out.rest_vertices.shape[1:], dtype=out.rest_vertices.dtype)
+        done = pending[ok]
+        pose[done], family[done], rounds[done] = cand[ok], fam[ok], r + 1
+        verts[done], joints[done], rest[done] = out.vertices[ok], out.joints[ok], out.rest_vertices[ok]
+        normals[done] = nrm[ok]
+        pending = pending[~ok]
+    assert verts is not None and joints is not None and rest is not None
+    return pose, family, BodyOutput(vertices=verts, joints=joints, rest_vertices=rest), rounds, normals
