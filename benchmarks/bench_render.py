@@ -1,0 +1,125 @@
+"""Renderer benchmark: prints ONE JSON object to stdout.
+
+Soft six-part masks forward + backward at 128 and 256 px for the full and the coarse Anny
+mesh at batch 1 and 16, exact hard labels of the full mesh at 256 px, the coarse body
+model's own forward + backward at batch 16 and the ratio soft(coarse, 256 px, B=16) /
+body(coarse, B=16). Bodies: mean shape, random mild poses, upright, 3 m from the camera,
+filling ~85 % of the image height. Times are medians of wall-clock repeats, in ms.
+
+    .venv/bin/python benchmarks/bench_render.py [--threads 2] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+
+import torch
+
+import everybody as eb
+from everybody import render
+
+
+def _scene(model, batch: int, size: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    pose = model.zero_pose(batch) + 0.15 * torch.randn(batch, model.num_joints, 3, generator=g)
+    pose[:, 0] = model.upright_orient
+    with torch.no_grad():
+        v = model(pose, model.mean_shape(batch)).vertices
+    v = v - (v.amax(1) + v.amin(1))[:, None] / 2
+    v[..., 2] += 3.0
+    f = 0.85 * size * 3.0 / 1.8
+    K = torch.tensor([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]])
+    return render.project_perspective(v, K)
+
+
+def _time(fn, repeats: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts) * 1e3
+
+
+def bench_soft(model, batch: int, size: int, repeats: int) -> dict:
+    pix, depth = _scene(model, batch, size)
+    weight = torch.rand(batch, 6, size, size, generator=torch.Generator().manual_seed(1))
+    cfg = render.SoftRenderConfig()
+
+    def step() -> None:
+        p = pix.clone().requires_grad_()
+        d = depth.clone().requires_grad_()
+        probs = render.soft_part_masks(p, d, model.faces, model.face_parts, (size, size), config=cfg)
+        (probs * weight).sum().backward()
+
+    ms = _time(step, repeats)
+    return {"ms_per_call": round(ms, 2), "ms_per_image": round(ms / batch, 3)}
+
+
+def bench_hard(model, batch: int, size: int, repeats: int) -> dict:
+    pix, depth = _scene(model, batch, size)
+    ms = _time(
+        lambda: render.hard_part_labels(pix, depth, model.faces, model.face_parts, (size, size)), repeats
+    )
+    return {"ms_per_call": round(ms, 2), "ms_per_image": round(ms / batch, 3)}
+
+
+def bench_body(model, batch: int, repeats: int) -> float:
+    g = torch.Generator().manual_seed(2)
+    pose0 = model.zero_pose(batch) + 0.15 * torch.randn(batch, model.num_joints, 3, generator=g)
+    shape0 = model.mean_shape(batch)
+
+    def step() -> None:
+        out = model(pose0.clone().requires_grad_(), shape0.clone().requires_grad_())
+        out.vertices.sum().backward()
+
+    return _time(step, repeats, warmup=2)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    full = eb.body.load("anny")
+    coarse = eb.body.load("anny", topology="notoes_collapse10pc")
+    res: dict = {
+        "device": "cpu",
+        "threads": torch.get_num_threads(),
+        "cpu": platform.processor() or platform.machine(),
+        "torch": torch.__version__,
+        "soft_config": {
+            k: getattr(render.SoftRenderConfig(), k) for k in ("sigma", "gamma", "eps", "chunk_pairs")
+        },
+        "soft_fwd_bwd": {},
+    }
+    for name, model in (("full", full), ("coarse", coarse)):
+        for size in (128, 256):
+            for batch in (1, 16):
+                reps = args.repeats if batch == 1 else max(3, args.repeats // 2 + 1)
+                res["soft_fwd_bwd"][f"{name}_{size}px_B{batch}"] = bench_soft(model, batch, size, reps)
+    res["hard_labels_full_256px_B16"] = bench_hard(full, 16, 256, max(3, args.repeats // 2 + 1))
+    res["hard_labels_full_256px_B1"] = bench_hard(full, 1, 256, args.repeats)
+    body_ms = bench_body(coarse, 16, args.repeats)
+    res["body_coarse_fwd_bwd_B16_ms"] = round(body_ms, 2)
+    soft_ms = bench_soft(coarse, 16, 256, args.repeats)["ms_per_call"]
+    res["soft_coarse_256px_B16_ms_same_run"] = soft_ms
+    res["ratio_soft_coarse_256px_B16_over_body_coarse_B16"] = round(soft_ms / body_ms, 2)
+    res["targets"] = {
+        "ratio_max": 3.0,
+        "hard_full_256px_ms_per_image_max": 50.0,
+        "ratio_met": soft_ms / body_ms <= 3.0,
+        "hard_met": res["hard_labels_full_256px_B16"]["ms_per_image"] <= 50.0,
+    }
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()
