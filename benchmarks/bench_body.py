@@ -14,9 +14,8 @@ import roma
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _timing import best_of  # noqa: E402
-
 import everybody as eb  # noqa: E402
+from _timing import best_of  # noqa: E402
 
 
 def bench(topology: str, b: int = 64) -> dict:

@@ -110,3 +110,24 @@ def test_fit_batch_unknown_method(anny_coarse):
     targets, _ = _camera_targets(anny_coarse)
     with pytest.raises(ValueError, match="method"):
         fit_batch(targets, _TinyRegressor(anny_coarse), Objective(anny_coarse), FitConfig(method="nope"))
+
+
+def test_head_only_p_step_matches_forward_and_moves(anny_coarse):
+    """trainable="head": same predictions as the full network before fine-tuning, trunk untouched."""
+    from everybody.regressor import Regressor, RegressorConfig
+
+    torch.manual_seed(0)
+    cfg = RegressorConfig(crop_size=32, channels=(8, 8, 16, 16), blocks=(1, 1, 1), head_channels=8,
+                          feature_dim=32, hidden_dim=32)  # fmt: skip
+    net = Regressor(cfg, mean_root=anny_coarse.upright_orient, mean_shape=anny_coarse.mean_shape(1)[0]).eval()
+    x = torch.randn(2, cfg.in_channels, 32, 32)
+    head = PerSampleRegressor(net, 2, trainable="head")
+    full = PerSampleRegressor(net, 2, trainable="all")
+    with torch.no_grad():
+        a, b, plain = head(x), full(x), net(x)
+    for k in ("pose", "shape", "cam"):
+        assert torch.allclose(a[k], plain[k], atol=1e-5) and torch.allclose(b[k], plain[k], atol=1e-5)
+    assert not any(k.startswith("net.backbone.stages") for k in head.params)
+    assert len(head.params) < len(full.params)
+    with pytest.raises(ValueError, match="trainable"):
+        PerSampleRegressor(net, 2, trainable="some")

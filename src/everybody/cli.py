@@ -93,6 +93,7 @@ def fit(
     device: str = typer.Option("cpu"),
     viz: bool = typer.Option(False, "--viz", help="write overlay and side-view pictures"),
     limit: int = typer.Option(None, help="fit only the first N items"),
+    preset: str = typer.Option("anny", help="anny (tuned defaults) | paper (the supplement's exact settings)"),
 ) -> None:
     """Fit a body mesh to every item of a dataset (keypoints + part masks)."""
     from dataclasses import replace
@@ -102,7 +103,10 @@ def fit(
 
     if method not in METHODS:
         _fail(ValueError(f"--method {method!r}: expected one of {', '.join(METHODS)}"))
-    cfg = FitConfig(method=method, schedule=schedule, shape_loss=shape_loss)
+    try:
+        cfg = FitConfig.preset(preset, method=method, schedule=schedule, shape_loss=shape_loss)
+    except ValueError as e:
+        _fail(e)
     if iters is not None:
         cfg = replace(cfg, p_step=replace(cfg.p_step, iters=iters), q_step=replace(cfg.q_step, iters=iters))
     if p_lr is not None:

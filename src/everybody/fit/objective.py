@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 import torch
 
 from everybody import losses
-from everybody.camera import project_camera_points
 from everybody.body.base import BodyModel
+from everybody.camera import project_camera_points
 from everybody.priors import AnnyPosePrior, AnnyShapePrior
 
 
@@ -51,7 +51,7 @@ class LossWeights:
     """Relative weights of the objective's terms (tuned on a validation seed, see README)."""
 
     keypoints: float = 1.0
-    shape: float = 300.0
+    shape: float = 2000.0
     pose_prior: float = 30.0
     shape_prior: float = 10.0
     theta: float = 1000.0
@@ -62,7 +62,7 @@ class LossWeights:
 class RenderSettings:
     """Soft-renderer settings for L_shape (crop resolution is in ``Targets``)."""
 
-    sigma: float = 1.0  # px^2, SoftRas blur
+    sigma: float = 0.2  # px^2, SoftRas blur (a wider blur inflates thin parts at crop resolution)
     gamma: float = 1e-2  # depth softmax temperature
 
 

@@ -47,7 +47,7 @@ def omr(
 ) -> tuple[Theta, dict[str, torch.Tensor]]:
     """Run OMR on a batch; every sample starts from the pretrained weights."""
     cfg = config or OMRConfig()
-    model = PerSampleRegressor(regressor, targets.batch_size)
+    model = PerSampleRegressor(regressor, targets.batch_size, cfg.p_step.trainable)
     theta_star: Theta | None = None
     opt = None
     theta, terms = None, {}

@@ -22,31 +22,71 @@ from everybody.losses import camera_scale_positivity
 
 @dataclass
 class PStepConfig:
-    """Adam on the network weights; the supplement's defaults: lr 1e-6, 20 iterations."""
+    """Adam on the network weights; the supplement's defaults: lr 1e-6, 20 iterations.
+
+    ``trainable``: "all" fine-tunes every weight (EFT's practice); "head" fine-tunes the
+    layers after the convolutional trunk (feature fc + iterative regression head) and
+    computes the trunk once per batch, which is several times faster on a CPU.
+    """
 
     iters: int = 20
     lr: float = 1e-6
+    trainable: str = "all"
+
+
+class _HeadView(torch.nn.Module):
+    """The regressor seen from its trunk features: forward(features) = net.head(features)."""
+
+    def __init__(self, net: torch.nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.net.head(feat)
 
 
 class PerSampleRegressor:
-    """B independent copies of a regressor's weights, evaluated with one vmapped call."""
+    """B independent copies of a regressor's (trainable) weights, evaluated with one vmapped call.
 
-    def __init__(self, regressor: torch.nn.Module, batch_size: int) -> None:
+    With ``trainable="head"`` the regressor must provide ``trunk(x)`` and ``head(features)``
+    with ``forward(x) == head(trunk(x))``; only the head's weights are copied per sample.
+    """
+
+    def __init__(self, regressor: torch.nn.Module, batch_size: int, trainable: str = "all") -> None:
+        if trainable not in ("all", "head"):
+            raise ValueError(f"trainable {trainable!r}: expected 'all' or 'head'")
         self.net = regressor.eval()
-        self.buffers = {k: v.detach() for k, v in regressor.named_buffers()}
+        self.trainable = trainable
+        self.module: torch.nn.Module = regressor if trainable == "all" else _HeadView(regressor)
+        prefix = "" if trainable == "all" else "net."
+        trunk_names = set()
+        if trainable == "head":
+            trunk_names = {prefix + n for n, _ in regressor.trunk_parameters()}
+        self.buffers = {k: v.detach() for k, v in self.module.named_buffers()}
+        self.frozen = {k: v.detach() for k, v in self.module.named_parameters() if k in trunk_names}
         self.params = {
             k: v.detach().unsqueeze(0).repeat(batch_size, *([1] * v.ndim)).requires_grad_()
-            for k, v in regressor.named_parameters()
+            for k, v in self.module.named_parameters()
+            if k not in trunk_names
         }
+        self._cache: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def _inputs(self, x: torch.Tensor) -> torch.Tensor:
+        if self.trainable == "all":
+            return x
+        if self._cache is None or self._cache[0] is not x:
+            with torch.no_grad():
+                self._cache = (x, self.net.trunk(x))
+        return self._cache[1]
 
     def __call__(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        net, buffers = self.net, self.buffers
+        module, fixed = self.module, {**self.frozen, **self.buffers}
 
         def one(params: dict[str, torch.Tensor], xi: torch.Tensor) -> dict[str, torch.Tensor]:
-            out = functional_call(net, (params, buffers), (xi.unsqueeze(0),))
+            out = functional_call(module, (params, fixed), (xi.unsqueeze(0),))
             return {k: v.squeeze(0) for k, v in out.items()}
 
-        return vmap(one)(self.params, x)
+        return vmap(one)(self.params, self._inputs(x))
 
 
 def predict_theta(pred: dict[str, torch.Tensor], targets: Targets, crop_size: int) -> Theta:

@@ -26,18 +26,39 @@ METHODS: tuple[str, ...] = ("regressor", "smplify", "smplify-mean", "eft", "omr"
 
 @dataclass
 class FitConfig:
-    """Everything that defines a fit; the defaults are the paper's (5P4Q, 20 iterations per step)."""
+    """Everything that defines a fit.
+
+    The defaults are the ``"anny"`` preset: the paper's schedule (5P4Q, 20 iterations per
+    step, Adam for both steps) with learning rates, loss weights and blur tuned for the shipped
+    regressor and Anny on a validation split (seeds 201/202, never the test seeds); see the
+    README. ``FitConfig.paper()`` gives the supplement's exact settings (P-step lr 1e-6 on all
+    weights, Q-step lr 1e-3), which are tuned for SPIN's ResNet-50 and SMPL.
+    """
 
     method: Method = "omr"
     shape_loss: bool = True
     schedule: str = "5P4Q"
-    p_step: PStepConfig = field(default_factory=PStepConfig)
-    q_step: QStepConfig = field(default_factory=QStepConfig)
+    p_step: PStepConfig = field(default_factory=lambda: PStepConfig(iters=20, lr=1e-4, trainable="head"))
+    q_step: QStepConfig = field(default_factory=lambda: QStepConfig(iters=20, lr=1e-2))
     smplify: SMPLifyConfig = field(default_factory=SMPLifyConfig)
     weights: LossWeights = field(default_factory=LossWeights)
     render: RenderSettings = field(default_factory=RenderSettings)
     mask_crop: int = 96  # px of the square crop where L_shape is rendered
     loss_topology: str = "notoes_collapse10pc"  # mesh used inside the optimisation
+
+    @classmethod
+    def paper(cls, **kw) -> FitConfig:
+        """The supplement's settings: lr 1e-6 on all network weights (P), lr 1e-3 (Q), 20 iterations."""
+        return cls(p_step=PStepConfig(iters=20, lr=1e-6, trainable="all"), q_step=QStepConfig(iters=20, lr=1e-3), **kw)
+
+    @classmethod
+    def preset(cls, name: str, **kw) -> FitConfig:
+        """"anny" (default, tuned) or "paper"."""
+        if name == "anny":
+            return cls(**kw)
+        if name == "paper":
+            return cls.paper(**kw)
+        raise ValueError(f"preset {name!r}: expected 'anny' or 'paper'")
 
 
 def build_targets(batch: dict, regressor: torch.nn.Module, mask_crop: int, device: str) -> Targets:
@@ -47,7 +68,7 @@ def build_targets(batch: dict, regressor: torch.nn.Module, mask_crop: int, devic
     kp = batch["keypoints"].float()
     w = (kp[..., 2] > 0).float()
     kp_w = torch.cat([kp[..., :2], w[..., None]], -1)
-    boxes = batch["box"].float()
+    boxes = reg.crop_boxes(batch["bbox"].float(), margin=regressor.config.box_margin)
     K = batch["K"].float()
     if not bool(batch["has_K"].all()):
         default = reg.default_intrinsics(batch["size"][:, 0], batch["size"][:, 1])
@@ -89,7 +110,7 @@ def fit_batch(targets: Targets, regressor: torch.nn.Module, objective: Objective
     if cfg.method == "smplify-mean":
         return smplify(targets, objective, cfg.smplify, cfg.shape_loss)
     if cfg.method == "eft":
-        model = PerSampleRegressor(regressor, targets.batch_size)
+        model = PerSampleRegressor(regressor, targets.batch_size, cfg.p_step.trainable)
         theta, terms, _ = p_step(model, targets, objective, cfg.p_step, cfg.shape_loss)
         return theta, terms
     if cfg.method == "omr":
