@@ -1,0 +1,115 @@
+"""Speed of the proxy regressor on this machine; prints one JSON object.
+
+inference: items/s of ``encode_proxy`` + forward at batch 64 (and forward alone), eval mode, no grad;
+training: items/s of full training steps (augmentation, proxy, forward, every loss of the default
+``TrainConfig`` incl. the coarse Anny body model, backward, Adam) on a generated 128-item dataset.
+
+    .venv/bin/python benchmarks/bench_regressor.py [--threads 2] [--steps 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _dataset(root: Path, body, n: int, size: int = 256) -> None:
+    """Random Anny bodies in front of a camera: projected keypoints, a crude two-part mask, gt."""
+    from everybody.data.dataset import DatasetWriter
+
+    g = torch.Generator().manual_seed(0)
+    pose = torch.randn(n, 22, 3, generator=g) * 0.15
+    pose[:, 0] = body.upright_orient
+    shape = body.mean_shape(n) + 0.1 * torch.randn(n, 6, generator=g)
+    transl = torch.tensor([0.0, 0.0, 4.0]) + 0.2 * torch.randn(n, 3, generator=g)
+    K = torch.tensor([[400.0, 0, size / 2], [0, 400, size / 2], [0, 0, 1]])
+    with torch.no_grad():
+        out = body(pose, shape, transl)
+    uv = (out.joints[..., :2] / out.joints[..., 2:]) @ K[:2, :2].T + K[:2, 2]
+    with DatasetWriter(root) as w:
+        for i in range(n):
+            kp = torch.cat([uv[i], torch.full((17, 1), 2.0)], -1).numpy()
+            lo, hi = np.clip(kp[:, :2].min(0), 0, size - 1), np.clip(kp[:, :2].max(0), 0, size - 1)
+            mask = np.zeros((size, size), np.uint8)
+            mask[int(lo[1]) : int(hi[1]), int(lo[0]) : int(hi[0])] = 2
+            gt = dict(
+                joints3d=out.joints[i].numpy(),
+                vertices=out.vertices[i].numpy(),
+                rest_vertices=out.rest_vertices[i].numpy(),
+                body_model=body.id,
+                params=body.params_to_json(pose[i], shape[i], transl[i]),
+                K=K.numpy(),
+            )
+            w.add(f"im{i:04d}", kp, None, size, size, K=K.numpy(), mask=mask, gt=gt)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--batch", type=int, default=64)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    import everybody as eb
+    from everybody import regressor
+    from everybody.regressor.model import Regressor
+
+    train_mod = sys.modules["everybody.regressor.train"]  # the module (``regressor.train`` is the function)
+    body = eb.body.load("anny", topology="notoes_collapse10pc")
+    B = args.batch
+    res: dict[str, object] = {"machine": platform.processor() or platform.machine(), "threads": args.threads, "batch": B}
+
+    reg = Regressor(mean_root=body.upright_orient, mean_shape=body.mean_shape(1)[0]).eval()
+    res["parameters_M"] = round(sum(p.numel() for p in reg.parameters()) / 1e6, 3)
+    g = torch.Generator().manual_seed(0)
+    kp = torch.cat([torch.rand(B, 17, 2, generator=g) * 200 + 28, torch.full((B, 17, 1), 2.0)], -1)
+    labels = torch.randint(0, 7, (B, 256, 256), dtype=torch.uint8, generator=g)
+    boxes = regressor.crop_boxes(torch.tensor([[28.0, 28.0, 200.0, 200.0]]).expand(B, 4))
+    cs, sig = reg.config.crop_size, reg.config.heatmap_sigma
+    with torch.no_grad():
+        reg(regressor.encode_proxy(kp, labels, boxes, cs, sig))  # warm-up
+        t = time.perf_counter()
+        for _ in range(args.steps):
+            x = regressor.encode_proxy(kp, labels, boxes, cs, sig)
+            reg(x)
+        dt = time.perf_counter() - t
+        t = time.perf_counter()
+        for _ in range(args.steps):
+            reg(x)
+        dt_fwd = time.perf_counter() - t
+    res["inference_items_per_s"] = round(args.steps * B / dt, 1)
+    res["forward_only_items_per_s"] = round(args.steps * B / dt_fwd, 1)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "bench"
+        _dataset(root, body, 2 * B)
+        cfg = regressor.TrainConfig(data=(str(root),), out=str(Path(tmp) / "x.pt"), batch_size=B, progress=False)
+        data = train_mod.load_train_data(cfg.data, reg.config, body)
+        reg.train()
+        opt = torch.optim.Adam(reg.parameters(), lr=1e-4)
+        times = []
+        for step in range(args.steps + 1):
+            t = time.perf_counter()
+            idx = torch.randperm(len(data), generator=torch.Generator().manual_seed(step))[:B]
+            batch = train_mod._augment(data, idx, cfg, reg.config, torch.Generator().manual_seed(step))
+            loss, _ = train_mod.compute_losses(reg, body, data, idx, batch, cfg, torch.device("cpu"))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            times.append(time.perf_counter() - t)
+    res["train_items_per_s"] = round(B * args.steps / sum(times[1:]), 1)  # first step is warm-up
+    res["train_body_batch"] = cfg.body_batch
+    print(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
