@@ -94,3 +94,17 @@ def test_regressor_output_is_finite(tiny):
     t = build_targets(load_batch(Dataset(tiny), [0, 1]), net, 64, "cpu")
     pred = net(t.proxy)
     assert all(torch.isfinite(v).all() for v in pred.values())
+
+
+def test_label_pool_makes_a_training_set(tmp_path):
+    from everybody.data import Dataset, read_gt
+    from everybody.fit.labels import label_pool
+
+    pool = tmp_path / "pool"
+    generate(pool, split="pool", n=3, seed=9, config=SynthConfig(image_size=128, batch_size=4), progress=False)
+    assert not (pool / "gt").exists()
+    summary = label_pool(pool, tmp_path / "lab", _fast("omr"), batch_size=4, progress=False)
+    ds = Dataset(tmp_path / "lab" / "dataset")
+    assert summary["labeled"] == 3 == len(ds) and bool(ds.has_gt.all()) and bool(ds.has_mask.all())
+    gt = read_gt(tmp_path / "lab" / "dataset" / "gt" / f"{ds.stems[0]}.npz")
+    assert gt["body_model"].startswith("anny") and len(gt["params"]["pose"]) == 22

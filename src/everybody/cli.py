@@ -56,7 +56,6 @@ def train(
     batch: int = typer.Option(None, help="batch size"),
     lr: float = typer.Option(None, help="learning rate"),
     seed: int = typer.Option(None, help="random seed"),
-    init: Path = typer.Option(None, help="start from this checkpoint (e.g. the shipped one)"),
     resume: bool = typer.Option(True, help="resume from OUT if it exists"),
     device: str = typer.Option("cpu"),
 ) -> None:
@@ -68,8 +67,7 @@ def train(
 
     cfg = TrainConfig(data=[d for d in data.split(",") if d], out=str(out))
     names = {f.name for f in fields(TrainConfig)}
-    over = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed, "device": device, "resume": resume,
-            "init": str(init) if init else None}  # fmt: skip
+    over = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed, "device": device, "resume": resume}
     cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None and k in names})
     try:
         path = run_train(cfg)
@@ -126,6 +124,26 @@ def fit(
     typer.echo(f"{len(items) - len(failed)} fitted, {len(failed)} failed -> {out}")
     for it in failed[:10]:
         typer.echo(f"  failed {it['stem']}: {it.get('error', '')}")
+
+
+@app.command()
+def label(
+    pool: Path = typer.Argument(..., help="2D-only dataset (keypoints + masks, no gt/)"),
+    out: Path = typer.Option(..., help="output: OUT/fits and OUT/dataset (with gt/ = the fits)"),
+    batch: int = typer.Option(32, help="images per batch"),
+    shape_loss: bool = typer.Option(True, "--shape-loss/--no-shape-loss"),
+    schedule: str = typer.Option("5P4Q"),
+    device: str = typer.Option("cpu"),
+) -> None:
+    """Make mesh labels for a 2D-only dataset with OMR (then: everybody train --data train,OUT/dataset)."""
+    from everybody.fit.labels import label_pool
+    from everybody.fit.run import FitConfig
+
+    try:
+        summary = label_pool(pool, out, FitConfig(schedule=schedule, shape_loss=shape_loss), batch_size=batch, device=device)
+    except (ValueError, OSError) as e:
+        _fail(e)
+    typer.echo(f"{summary['labeled']} labelled, {len(summary['dropped'])} dropped -> {out / 'dataset'}")
 
 
 @app.command(name="eval")
