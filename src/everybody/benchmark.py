@@ -6,6 +6,7 @@ Every method starts from the same shipped regressor. Datasets are made once and 
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -83,8 +84,6 @@ def run_benchmark(
         cfg = _config(base, method, shape, over)
         fits = data.parent / f"{data.name}-fits" / label
         if fits.exists():  # benchmark runs are recomputed, never mixed with stale fits
-            import shutil
-
             shutil.rmtree(fits)
         t0 = time.perf_counter()
         fit_dataset(data, fits, cfg, regressor=net, batch_size=batch_size, device=device, progress=progress)

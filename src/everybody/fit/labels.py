@@ -23,13 +23,14 @@ def labeled_dataset(pool_dir: str | Path, fits_dir: str | Path, out_dir: str | P
     ok = set(fits.ok_stems)
     out = Path(out_dir)
     writer = DatasetWriter(out)
+    already = writer.done_stems()
     kept, dropped = [], []
     for i in range(len(pool)):
         item = pool.item(i)
         if item.stem not in ok:
             dropped.append(item.stem)
             continue
-        if item.stem in writer.done_stems():
+        if item.stem in already:
             kept.append(item.stem)
             continue
         mask = pool.load_mask(i)[0] if item.has_mask else None
