@@ -127,7 +127,30 @@ def test_head_only_p_step_matches_forward_and_moves(anny_coarse):
         a, b, plain = head(x), full(x), net(x)
     for k in ("pose", "shape", "cam"):
         assert torch.allclose(a[k], plain[k], atol=1e-5) and torch.allclose(b[k], plain[k], atol=1e-5)
-    assert not any(k.startswith("net.backbone.stages") for k in head.params)
+    assert not any(k.startswith("backbone.stages") for k in head.params)
+    assert set(head.params) == {f"{n}.{p}" for n in net.head_layer_names() for p in ("weight", "bias")}
     assert len(head.params) < len(full.params)
     with pytest.raises(ValueError, match="trainable"):
         PerSampleRegressor(net, 2, trainable="some")
+
+
+def test_head_only_p_step_samples_are_independent(anny_coarse):
+    """Per-sample head layers (batched matrix products): item 0 in a batch equals item 0 alone."""
+    from everybody.regressor import Regressor, RegressorConfig
+
+    torch.manual_seed(0)
+    cfg = RegressorConfig(crop_size=32, channels=(8, 8, 16, 16), blocks=(1, 1, 1), head_channels=8,
+                          feature_dim=32, hidden_dim=32)  # fmt: skip
+    net = Regressor(cfg, mean_root=anny_coarse.upright_orient, mean_shape=anny_coarse.mean_shape(1)[0]).eval()
+    targets, _ = _camera_targets(anny_coarse, b=2)
+    targets.proxy = torch.randn(2, cfg.in_channels, 32, 32, generator=torch.Generator().manual_seed(1))
+    obj = Objective(anny_coarse)
+    pcfg = PStepConfig(iters=4, lr=1e-3, trainable="head")
+    both, _, _ = p_step(PerSampleRegressor(net, 2, "head"), targets, obj, pcfg, use_shape_loss=False)
+    one_t = Targets(**{k: (v[:1] if isinstance(v, torch.Tensor) else v) for k, v in targets.__dict__.items()})
+    one, _, _ = p_step(PerSampleRegressor(net, 1, "head"), one_t, obj, pcfg, use_shape_loss=False)
+    assert torch.allclose(both.pose[:1], one.pose, atol=1e-5)
+    assert torch.allclose(both.shape[:1], one.shape, atol=1e-5)
+    with torch.no_grad():
+        plain = net(targets.proxy)
+    assert not torch.allclose(plain["pose"], both.pose)

@@ -338,6 +338,13 @@ def test_tiny_training_writes_checkpoint_and_resumes(tiny_data, tmp_path):
     small = regressor.export_checkpoint(out, tmp_path / "small.pt")
     assert "optimizer" not in torch.load(small, weights_only=True)
     assert regressor.load(small).config == reg.config
+    # init: a new run (step 0) that starts from the exported weights, with their architecture
+    cfg3 = regressor.TrainConfig(**{**cfg.__dict__, "out": str(tmp_path / "ft.pt"), "init": str(small),
+                                    "regressor": regressor.RegressorConfig(), "max_steps": 1, "lr": 1e-9})
+    regressor.train(cfg3)
+    ck3 = torch.load(tmp_path / "ft.pt", weights_only=True)
+    assert ck3["step"] == 1 and ck3["config"]["channels"] == list(SMALL.channels)
+    assert torch.allclose(ck3["model"]["dec.weight"], ck2["model"]["dec.weight"], atol=1e-6)
 
 
 def test_load_errors(tmp_path):

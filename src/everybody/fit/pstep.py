@@ -2,7 +2,8 @@
 
 Every sample of a batch gets its own copy of the pretrained weights, stacked along a new
 leading axis; one ``torch.func.vmap`` over ``functional_call`` evaluates all copies at once
-(convolutions become grouped ones), so there is no Python loop over images. Adam is
+(convolutions become grouped ones), so there is no Python loop over images; a head-only
+P-step runs the head's per-sample linear layers as batched matrix products. Adam is
 element-wise, so one optimiser over the stacked copies equals one optimiser per sample.
 BatchNorm and dropout stay in eval mode; the pretrained weights are restored for every
 new batch (each call starts from ``regressor``'s own weights).
@@ -34,22 +35,15 @@ class PStepConfig:
     trainable: str = "all"
 
 
-class _HeadView(torch.nn.Module):
-    """The regressor seen from its trunk features: forward(features) = net.head(features)."""
-
-    def __init__(self, net: torch.nn.Module) -> None:
-        super().__init__()
-        self.net = net
-
-    def forward(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
-        return self.net.head(feat)
-
-
 class PerSampleRegressor:
-    """B independent copies of a regressor's (trainable) weights, evaluated with one vmapped call.
+    """B independent copies of a regressor's (trainable) weights, evaluated in one batched call.
 
-    With ``trainable="head"`` the regressor must provide ``trunk(x)`` and ``head(features)``
-    with ``forward(x) == head(trunk(x))``; only the head's weights are copied per sample.
+    ``trainable="all"``: every weight is copied and one ``vmap`` over ``functional_call``
+    evaluates all copies. ``trainable="head"``: the regressor must provide ``trunk(x)``,
+    ``head(features, weights=None)`` (``forward(x) == head(trunk(x))``), ``head_layer_names()``
+    and ``trunk_parameters()``; only the head's linear layers are copied, the trunk runs once per
+    batch, and the head runs its per-sample layers as batched matrix products (several times
+    faster than vmap, whose per-sample weight gradients come out transposed and get copied).
     """
 
     def __init__(self, regressor: torch.nn.Module, batch_size: int, trainable: str = "all") -> None:
@@ -57,36 +51,37 @@ class PerSampleRegressor:
             raise ValueError(f"trainable {trainable!r}: expected 'all' or 'head'")
         self.net = regressor.eval()
         self.trainable = trainable
-        self.module: torch.nn.Module = regressor if trainable == "all" else _HeadView(regressor)
-        prefix = "" if trainable == "all" else "net."
-        trunk_names = set()
-        if trainable == "head":
-            trunk_names = {prefix + n for n, _ in regressor.trunk_parameters()}
-        self.buffers = {k: v.detach() for k, v in self.module.named_buffers()}
-        self.frozen = {k: v.detach() for k, v in self.module.named_parameters() if k in trunk_names}
+        if trainable == "all":
+            names = [k for k, _ in regressor.named_parameters()]
+        else:
+            trunk = {n for n, _ in regressor.trunk_parameters()}
+            names = [f"{layer}.{p}" for layer in regressor.head_layer_names() for p in ("weight", "bias")]
+            rest = {n for n, _ in regressor.named_parameters()} - trunk - set(names)
+            if rest:
+                raise ValueError(f"trainable 'head': parameters outside the trunk and the head layers: {sorted(rest)}")
+        own = dict(regressor.named_parameters())
+        self.buffers = {k: v.detach() for k, v in regressor.named_buffers()}
         self.params = {
-            k: v.detach().unsqueeze(0).repeat(batch_size, *([1] * v.ndim)).requires_grad_()
-            for k, v in self.module.named_parameters()
-            if k not in trunk_names
+            k: own[k].detach().unsqueeze(0).repeat(batch_size, *([1] * own[k].ndim)).requires_grad_() for k in names
         }
         self._cache: tuple[torch.Tensor, torch.Tensor] | None = None
 
-    def _inputs(self, x: torch.Tensor) -> torch.Tensor:
-        if self.trainable == "all":
-            return x
+    def _features(self, x: torch.Tensor) -> torch.Tensor:
         if self._cache is None or self._cache[0] is not x:
             with torch.no_grad():
                 self._cache = (x, self.net.trunk(x))
         return self._cache[1]
 
     def __call__(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        module, fixed = self.module, {**self.frozen, **self.buffers}
+        if self.trainable == "head":
+            return self.net.head(self._features(x), weights=self.params)
+        module, buffers = self.net, self.buffers
 
         def one(params: dict[str, torch.Tensor], xi: torch.Tensor) -> dict[str, torch.Tensor]:
-            out = functional_call(module, (params, fixed), (xi.unsqueeze(0),))
+            out = functional_call(module, (params, buffers), (xi.unsqueeze(0),))
             return {k: v.squeeze(0) for k, v in out.items()}
 
-        return vmap(one)(self.params, self._inputs(x))
+        return vmap(one)(self.params, x)
 
 
 def predict_theta(pred: dict[str, torch.Tensor], targets: Targets, crop_size: int) -> Theta:
@@ -113,7 +108,8 @@ def p_step(
     """
     cfg = config or PStepConfig()
     crop = model.net.config.crop_size
-    opt = optimizer or torch.optim.Adam(list(model.params.values()), lr=cfg.lr)
+    # the fused kernel is one pass over the B stacked weight copies (about 5x the default on a CPU)
+    opt = optimizer or torch.optim.Adam(list(model.params.values()), lr=cfg.lr, fused=True)
     for group in opt.param_groups:
         group["lr"] = cfg.lr
     x = targets.proxy

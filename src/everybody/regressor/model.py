@@ -198,6 +198,27 @@ class Backbone(nn.Module):
         return torch.relu(self.fc(y.flatten(1)))
 
 
+class _PerSampleLinear(torch.autograd.Function):
+    """y_b = W_b x_b + c_b; the weight gradient is written as a contiguous outer product."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, w: Tensor, b: Tensor) -> Tensor:  # type: ignore[override]
+        ctx.save_for_backward(x, w)
+        return torch.baddbmm(b[:, :, None], w, x[:, :, None])[..., 0]
+
+    @staticmethod
+    def backward(ctx, g: Tensor):  # type: ignore[override]
+        x, w = ctx.saved_tensors
+        gx = torch.bmm(g[:, None, :], w)[:, 0] if ctx.needs_input_grad[0] else None
+        gw = g[:, :, None] * x[:, None, :] if ctx.needs_input_grad[1] else None
+        return gx, gw, g if ctx.needs_input_grad[2] else None
+
+
+def per_sample_linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """x (B, in), weight (B, out, in), bias (B, out) -> (B, out): one linear layer per sample."""
+    return _PerSampleLinear.apply(x, weight, bias)
+
+
 class Regressor(nn.Module):
     """Proxy input -> body model parameters and weak camera (see the module docstring)."""
 
@@ -263,21 +284,36 @@ class Regressor(nn.Module):
         prefixes = ("backbone.stem", "backbone.stages", "backbone.reduce")
         return [(n, p) for n, p in self.named_parameters() if n.startswith(prefixes)]
 
-    def head(self, trunk_out: Tensor) -> dict[str, Tensor]:
-        """Feature fc (+ proxy-statistics fc) and iterative error feedback from the mean parameters."""
+    def head(self, trunk_out: Tensor, weights: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
+        """Feature fc (+ proxy-statistics fc) and iterative error feedback from the mean parameters.
+
+        weights: optional per-sample copies of the head's layers, ``"<layer>.weight"`` (B, out, in)
+        and ``"<layer>.bias"`` (B, out) for every layer of ``head_layer_names()``: sample b is then
+        computed with its own weights (batched matrix products, as the P-step needs).
+        """
+
+        def lin(name: str, x: Tensor) -> Tensor:
+            if weights is None:
+                return self.get_submodule(name)(x)
+            return per_sample_linear(x, weights[name + ".weight"], weights[name + ".bias"])
+
         if self.geo is None:
             maps, stats = trunk_out, None
         else:
             maps, stats = trunk_out[:, :-NUM_PROXY_STATS], trunk_out[:, -NUM_PROXY_STATS:]
-        feat = torch.relu(self.backbone.fc(maps))
+        feat = torch.relu(lin("backbone.fc", maps))
         if stats is not None:
-            feat = torch.cat([feat, torch.relu(self.geo(stats))], 1)
+            feat = torch.cat([feat, torch.relu(lin("geo", stats))], 1)
         theta = self.mean_params.expand(trunk_out.shape[0], -1)
         for _ in range(self.config.n_iter):  # fixed count: no data-dependent control flow
-            h = torch.relu(self.fc1(torch.cat([feat, theta], 1)))
-            h = torch.relu(self.fc2(h))
-            theta = theta + self.dec(h)
+            h = torch.relu(lin("fc1", torch.cat([feat, theta], 1)))
+            h = torch.relu(lin("fc2", h))
+            theta = theta + lin("dec", h)
         return self.split(theta)
+
+    def head_layer_names(self) -> list[str]:
+        """The linear layers ``head`` uses, whose parameters are all the non-trunk ones."""
+        return ["backbone.fc"] + ([] if self.geo is None else ["geo"]) + ["fc1", "fc2", "dec"]
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         """x (B, C, S, S) proxy -> dict pose6d (B,22,6), rotmat (B,22,3,3), pose (B,22,3), shape (B,6), cam (B,3)."""

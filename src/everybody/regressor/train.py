@@ -83,7 +83,9 @@ class TrainConfig:
 
     data: dataset directories (one stream over all); out: checkpoint path; epochs, batch_size, lr (Adam,
     cosine decay to ``lr * lr_final``), weight_decay, grad_clip; seed; device; num_workers: threads used
-    to preload the datasets; resume: continue from ``out`` if it exists; topology: Anny mesh of the
+    to preload the datasets; resume: continue from ``out`` if it exists; init: start a new run
+    from the weights (and architecture) of this checkpoint, e.g. the shipped one when retraining on
+    mesh labels (ignored when resuming); topology: Anny mesh of the
     losses; jitter_scale / jitter_shift: crop box scale factor in [1 - a, 1 + a] and centre shift in
     [-b, b] box sizes; kp_dropout: probability of hiding a labelled keypoint from the input; kp_noise:
     std of input keypoint noise in box sizes; body_batch: items per batch with body-model losses;
@@ -109,6 +111,7 @@ class TrainConfig:
     device: str = "cpu"
     num_workers: int = 2
     resume: bool = False
+    init: str | None = None
     topology: str = "notoes_collapse10pc"
     jitter_scale: float = 0.08
     jitter_shift: float = 0.05
@@ -481,7 +484,13 @@ def train(cfg: TrainConfig) -> Path:
             raise ValueError(f"{out}: format: not a training checkpoint of everybody.regressor ({ckpt.get('format')!r})")
         rcfg = RegressorConfig.from_dict(dict(ckpt["config"]), str(out))
     body = eb.body.load("anny", topology=cfg.topology)
-    if ckpt is None:  # parameters refer to the Anny version in use (they hold for every Anny topology)
+    init_state = None
+    if ckpt is None and cfg.init:
+        from everybody.regressor.model import load as load_regressor
+
+        init_reg = load_regressor(cfg.init)
+        rcfg, init_state = init_reg.config, init_reg.state_dict()
+    elif ckpt is None:  # parameters refer to the Anny version in use (they hold for every Anny topology)
         rcfg = replace(cfg.regressor, body_model=f"{body.id.split('/')[0]}/anny")
     t0 = time.time()
     data = load_train_data(cfg.data, rcfg, body, cfg.max_items, cfg.num_workers)
@@ -490,6 +499,8 @@ def train(cfg: TrainConfig) -> Path:
     body = body.to(device)
     opt = torch.optim.Adam(reg.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, history = 0, []
+    if init_state is not None:
+        reg.load_state_dict(init_state)
     if ckpt is not None:
         reg.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
