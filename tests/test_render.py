@@ -236,6 +236,31 @@ def test_gradcheck_soft_masks_and_silhouette():
     assert torch.autograd.gradcheck(sil, (pix,), eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
 
 
+def test_depth_softmax_one_pass_equals_max_pass(monkeypatch):
+    """The fixed-offset weights (one pass) and the per-pixel-maximum ones give the same masks and
+    gradients; a gamma too small for the one-pass range takes the second path and stays finite."""
+    from everybody.render import soft
+
+    pix, dep, faces, parts = _tiny_scene(torch.float32)
+    cfg = render.SoftRenderConfig(sigma=1.0, gamma=0.01, cull_backfaces=False)
+    w = torch.rand(1, 6, 10, 13, generator=torch.Generator().manual_seed(3))
+
+    def run():
+        p, d = pix.clone().requires_grad_(), dep.clone().requires_grad_()
+        out = render.soft_part_masks(p, d, faces, parts, (10, 13), config=cfg)
+        (out * w).sum().backward()
+        return out, p.grad, d.grad
+
+    one = run()
+    monkeypatch.setattr(soft, "_EXP_RANGE", {})
+    two = run()
+    for a, b in zip(one, two, strict=True):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)
+    monkeypatch.undo()
+    cfg = render.SoftRenderConfig(sigma=1.0, gamma=1e-3, cull_backfaces=False)  # outside the one-pass range
+    assert all(torch.isfinite(t).all() for t in run())
+
+
 def test_soft_iou_loss_finite_differences(anny_coarse):
     m = anny_coarse
     pix, dep = _posed_anny(m, 48, dtype=torch.float64)

@@ -14,7 +14,8 @@ Model (per face j and pixel centre q; pixel conventions as in ``everybody.render
   triangle; outside, the plane is clamped to the range of the face's three vertex values.
 * Parts (SoftRas's depth softmax, used to split the silhouette):
   ``w_j = D_j exp(zeta_j / gamma)``, ``P_k = S * sum_{j in part k} w_j / sum_j w_j``,
-  evaluated with the per-pixel maximum of ``log w_j`` subtracted. The background is the
+  evaluated as ``exp(log w_j - c)`` with a fixed ``c`` when the range of ``log w_j`` fits the
+  dtype (gamma >= 0.008 in float32), else with the per-pixel maximum of ``log w_j`` subtracted. The background is the
   ``1 - S`` left by the silhouette, so ``sum_k P_k = S`` and a part hidden behind a nearer
   part (by much more than gamma in zeta) gets ~0.
 * Faces with a vertex at depth <= near, zero-area faces and (by default) back faces,
@@ -47,6 +48,8 @@ from everybody.render import pairs as P
 NUM_PARTS = 6
 _AREA_EPS = 1e-8  # px^2: twice-area below which a face counts as degenerate
 _PLANE_AREA = 1e-2  # px^2: smallest twice-area used for a face's depth plane
+_LOG_D_FLOOR = -30.0  # log D below which a pair's depth-softmax weight may underflow to 0
+_EXP_RANGE = {torch.float32: 80.0, torch.float64: 700.0}  # |t| for which exp(t) and sums stay finite
 
 
 @dataclass(frozen=True)
@@ -306,9 +309,16 @@ class _SoftRaster(torch.autograd.Function):
         dev, dt = table.device, table.dtype
         na = plan.n_active
         logsum = torch.zeros(na, dtype=dt, device=dev)
-        wmax = torch.full((na,), -math.inf, dtype=dt, device=dev)
         stash = []
         inv_g = 1.0 / gamma
+        # log w_j = log D_j + zeta_j / gamma lies in [_LOG_D_FLOOR, 1 / gamma] (lower pairs are
+        # negligible and may underflow to 0); when that range fits the
+        # dtype's exp range around a fixed offset, weights are exp(log w - offset) in one pass,
+        # else (very small gamma) the per-pixel maximum is subtracted (a second pass)
+        offset = 0.5 * (inv_g + _LOG_D_FLOOR)  # the middle of that range
+        one_pass = with_parts and 0.5 * (inv_g - _LOG_D_FLOOR) <= _EXP_RANGE.get(dt, 0.0)
+        acc = torch.zeros(na * NUM_PARTS, dtype=dt, device=dev) if with_parts else None
+        wmax = None if one_pass or not with_parts else torch.full((na,), -math.inf, dtype=dt, device=dev)
         aff_all, cst_all = _span_coef(table, plan)
         for s0, s1, w in plan.spans.chunks:
             aff, cst = aff_all[:, s0:s1], cst_all[:, s0:s1]
@@ -332,7 +342,11 @@ class _SoftRaster(torch.autograd.Function):
             if with_parts:
                 zp, zc = _plane_depth(lin, cst)
                 lw = (l1 + x).add_(zc.reshape(-1), alpha=inv_g)  # log D + zeta / gamma
-                wmax.scatter_reduce_(0, idx, lw, "amax", include_self=True)
+                if one_pass:
+                    lw = lw.sub_(offset).exp_()
+                    acc.index_add_(0, _chunk_index(plan.pbase, s0, s1, w), lw)
+                else:
+                    wmax.scatter_reduce_(0, idx, lw, "amax", include_self=True)
                 item[1] = lw
                 item[5] = zp - zc  # < 0 clamped low, > 0 clamped high, 0 inside
             stash.append(item)
@@ -341,13 +355,15 @@ class _SoftRaster(torch.autograd.Function):
         if not with_parts:
             ctx.save_for_backward(table, logsum)
             return torch.zeros(plan.npix, dtype=dt, device=dev).index_copy_(0, plan.active, sil)
-        acc = torch.zeros(na * NUM_PARTS, dtype=dt, device=dev)
-        for (s0, s1, w), item in zip(plan.spans.chunks, stash, strict=True):
-            wt = torch.exp(item[1].sub_(wmax.index_select(0, _chunk_index(plan.base, s0, s1, w))))
-            acc.index_add_(0, _chunk_index(plan.pbase, s0, s1, w), wt)
-            item[1] = wt  # the normalised weight, for the backward pass
+        if not one_pass:
+            for (s0, s1, w), item in zip(plan.spans.chunks, stash, strict=True):
+                wt = torch.exp(item[1].sub_(wmax.index_select(0, _chunk_index(plan.base, s0, s1, w))))
+                acc.index_add_(0, _chunk_index(plan.pbase, s0, s1, w), wt)
+                item[1] = wt  # the weight relative to the pixel's largest, for the backward pass
         acc = acc.view(NUM_PARTS, na)
-        inv_total = 1.0 / acc.sum(0).clamp_min(1.0)  # the total is >= 1: the max term is 1
+        total = acc.sum(0)
+        # a pixel whose pairs all underflowed (D far below eps) has a zero silhouette too
+        inv_total = torch.where(total > 0, 1.0 / total.clamp_min(torch.finfo(dt).tiny), 0.0)
         probs = acc * (sil * inv_total)
         ctx.save_for_backward(table, logsum, acc, inv_total)
         out = torch.zeros(plan.npix * NUM_PARTS, dtype=dt, device=dev)
