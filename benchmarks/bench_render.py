@@ -3,8 +3,8 @@
 Soft six-part masks forward + backward at 128 and 256 px for the full and the coarse Anny
 mesh at batch 1 and 16, exact hard labels of the full mesh at 256 px, the coarse body
 model's own forward + backward at batch 16 and the ratio soft(coarse, 256 px, B=16) /
-body(coarse, B=16). Bodies: mean shape, random mild poses, upright, 3 m from the camera,
-filling ~85 % of the image height. Times are medians of wall-clock repeats, in ms.
+body(coarse, B=16), at the default blur and at the fitting's. Bodies: mean shape, random mild
+poses, upright, 3 m from the camera, filling ~85 % of the image height. Times are medians of wall-clock repeats, in ms.
 
     .venv/bin/python benchmarks/bench_render.py [--threads 2] [--repeats 5]
 """
@@ -47,10 +47,10 @@ def _time(fn, repeats: int, warmup: int = 1) -> float:
     return statistics.median(ts) * 1e3
 
 
-def bench_soft(model, batch: int, size: int, repeats: int) -> dict:
+def bench_soft(model, batch: int, size: int, repeats: int, cfg: render.SoftRenderConfig | None = None) -> dict:
     pix, depth = _scene(model, batch, size)
     weight = torch.rand(batch, 6, size, size, generator=torch.Generator().manual_seed(1))
-    cfg = render.SoftRenderConfig()
+    cfg = cfg or render.SoftRenderConfig()
 
     def step() -> None:
         p = pix.clone().requires_grad_()
@@ -112,6 +112,13 @@ def main() -> None:
     soft_ms = bench_soft(coarse, 16, 256, args.repeats)["ms_per_call"]
     res["soft_coarse_256px_B16_ms_same_run"] = soft_ms
     res["ratio_soft_coarse_256px_B16_over_body_coarse_B16"] = round(soft_ms / body_ms, 2)
+    # the blur the fitting uses (FitConfig().render.sigma): fewer face-pixel pairs
+    from everybody.fit.objective import RenderSettings
+
+    fit_sigma = RenderSettings().sigma
+    fit_ms = bench_soft(coarse, 16, 256, args.repeats, render.SoftRenderConfig(sigma=fit_sigma))["ms_per_call"]
+    res[f"soft_coarse_256px_B16_sigma{fit_sigma}_ms_same_run"] = fit_ms
+    res[f"ratio_at_fit_sigma{fit_sigma}_over_body_coarse_B16"] = round(fit_ms / body_ms, 2)
     res["targets"] = {
         "ratio_max": 3.0,
         "hard_full_256px_ms_per_image_max": 50.0,
