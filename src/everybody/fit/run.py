@@ -43,7 +43,7 @@ class FitConfig:
     smplify: SMPLifyConfig = field(default_factory=SMPLifyConfig)
     weights: LossWeights = field(default_factory=LossWeights)
     render: RenderSettings = field(default_factory=RenderSettings)
-    mask_crop: int = 96  # px of the square crop where L_shape is rendered
+    mask_crop: int = 128  # px of the square crop where L_shape is rendered
     loss_topology: str = "notoes_collapse10pc"  # mesh used inside the optimisation
 
     @classmethod
