@@ -345,6 +345,14 @@ def test_tiny_training_writes_checkpoint_and_resumes(tiny_data, tmp_path):
     ck3 = torch.load(tmp_path / "ft.pt", weights_only=True)
     assert ck3["step"] == 1 and ck3["config"]["channels"] == list(SMALL.channels)
     assert torch.allclose(ck3["model"]["dec.weight"], ck2["model"]["dec.weight"], atol=1e-6)
+    # init="default": the shipped regressor's architecture and weights
+    cfg4 = regressor.TrainConfig(**{**cfg3.__dict__, "out": str(tmp_path / "ft2.pt"), "init": "default",
+                                    "max_steps": 1, "body_batch": 2, "batch_size": 2})
+    regressor.train(cfg4)
+    shipped = regressor.load_default()
+    ck4 = torch.load(tmp_path / "ft2.pt", weights_only=True)
+    assert ck4["config"]["channels"] == list(shipped.config.channels)
+    assert torch.allclose(ck4["model"]["dec.weight"], shipped.state_dict()["dec.weight"], atol=1e-6)
 
 
 def test_load_errors(tmp_path):

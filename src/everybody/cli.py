@@ -57,7 +57,7 @@ def train(
     lr: float = typer.Option(None, help="learning rate"),
     seed: int = typer.Option(None, help="random seed"),
     resume: bool = typer.Option(True, help="resume from OUT if it exists"),
-    init: Path = typer.Option(None, help="start from this checkpoint's weights (e.g. the shipped one)"),
+    init: str = typer.Option(None, help="start from this checkpoint's weights ('default': the shipped one)"),
     time_limit: float = typer.Option(None, help="stop after this many seconds of training (the schedule completes)"),
     device: str = typer.Option("cpu"),
 ) -> None:
@@ -70,7 +70,7 @@ def train(
     cfg = TrainConfig(data=[d for d in data.split(",") if d], out=str(out))
     names = {f.name for f in fields(TrainConfig)}
     over = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed, "device": device, "resume": resume,
-            "init": str(init) if init else None, "time_limit_s": time_limit}
+            "init": init, "time_limit_s": time_limit}
     cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None and k in names})
     try:
         path = run_train(cfg)

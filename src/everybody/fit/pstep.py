@@ -84,6 +84,15 @@ class PerSampleRegressor:
         return vmap(one)(self.params, x)
 
 
+def _adam(params: list[torch.Tensor], lr: float) -> torch.optim.Optimizer:
+    """Adam, fused where the device supports it (one pass over the B stacked weight copies,
+    about 5x the default implementation on a CPU)."""
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, ValueError):
+        return torch.optim.Adam(params, lr=lr)
+
+
 def predict_theta(pred: dict[str, torch.Tensor], targets: Targets, crop_size: int) -> Theta:
     """Regressor outputs -> Theta in the dataset camera (weak camera -> perspective translation)."""
     from everybody import regressor as reg
@@ -108,8 +117,7 @@ def p_step(
     """
     cfg = config or PStepConfig()
     crop = model.net.config.crop_size
-    # the fused kernel is one pass over the B stacked weight copies (about 5x the default on a CPU)
-    opt = optimizer or torch.optim.Adam(list(model.params.values()), lr=cfg.lr, fused=True)
+    opt = optimizer or _adam(list(model.params.values()), cfg.lr)
     for group in opt.param_groups:
         group["lr"] = cfg.lr
     x = targets.proxy

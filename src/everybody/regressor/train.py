@@ -84,8 +84,8 @@ class TrainConfig:
     data: dataset directories (one stream over all); out: checkpoint path; epochs, batch_size, lr (Adam,
     cosine decay to ``lr * lr_final``), weight_decay, grad_clip; seed; device; num_workers: threads used
     to preload the datasets; resume: continue from ``out`` if it exists; init: start a new run
-    from the weights (and architecture) of this checkpoint, e.g. the shipped one when retraining on
-    mesh labels (ignored when resuming); topology: Anny mesh of the
+    from the weights (and architecture) of this checkpoint ("default": the shipped one, as when
+    retraining on mesh labels; ignored when resuming); topology: Anny mesh of the
     losses; jitter_scale / jitter_shift: crop box scale factor in [1 - a, 1 + a] and centre shift in
     [-b, b] box sizes; kp_dropout: probability of hiding a labelled keypoint from the input; kp_noise:
     std of input keypoint noise in box sizes; body_batch: items per batch with body-model losses;
@@ -486,9 +486,10 @@ def train(cfg: TrainConfig) -> Path:
     body = eb.body.load("anny", topology=cfg.topology)
     init_state = None
     if ckpt is None and cfg.init:
+        from everybody.regressor.model import default_checkpoint_path
         from everybody.regressor.model import load as load_regressor
 
-        init_reg = load_regressor(cfg.init)
+        init_reg = load_regressor(default_checkpoint_path() if cfg.init == "default" else cfg.init)
         rcfg, init_state = init_reg.config, init_reg.state_dict()
     elif ckpt is None:  # parameters refer to the Anny version in use (they hold for every Anny topology)
         rcfg = replace(cfg.regressor, body_model=f"{body.id.split('/')[0]}/anny")
