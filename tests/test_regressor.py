@@ -345,6 +345,16 @@ def test_tiny_training_writes_checkpoint_and_resumes(tiny_data, tmp_path):
     ck3 = torch.load(tmp_path / "ft.pt", weights_only=True)
     assert ck3["step"] == 1 and ck3["config"]["channels"] == list(SMALL.channels)
     assert torch.allclose(ck3["model"]["dec.weight"], ck2["model"]["dec.weight"], atol=1e-6)
+    # the same through the CLI
+    from typer.testing import CliRunner
+
+    from everybody.cli import app
+
+    res = CliRunner().invoke(app, ["train", "--data", str(tiny_data / "gt"), "--out", str(tmp_path / "cli.pt"),
+                                   "--init", str(small), "--max-steps", "1", "--batch", "4", "--lr", "1e-9"])
+    assert res.exit_code == 0, res.output
+    ck5 = torch.load(tmp_path / "cli.pt", weights_only=True)
+    assert ck5["step"] == 1 and ck5["config"]["channels"] == list(SMALL.channels)
     # init="default": the shipped regressor's architecture and weights
     cfg4 = regressor.TrainConfig(**{**cfg3.__dict__, "out": str(tmp_path / "ft2.pt"), "init": "default",
                                     "max_steps": 1, "body_batch": 2, "batch_size": 2})

@@ -59,6 +59,7 @@ def train(
     resume: bool = typer.Option(True, help="resume from OUT if it exists"),
     init: str = typer.Option(None, help="start from this checkpoint's weights ('default': the shipped one)"),
     time_limit: float = typer.Option(None, help="stop after this many seconds of training (the schedule completes)"),
+    max_steps: int = typer.Option(None, help="stop after this many steps in total (the schedule completes)"),
     device: str = typer.Option("cpu"),
 ) -> None:
     """Train (or retrain) the proxy-input regressor on dataset directories."""
@@ -70,7 +71,8 @@ def train(
     cfg = TrainConfig(data=[d for d in data.split(",") if d], out=str(out))
     names = {f.name for f in fields(TrainConfig)}
     over = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed, "device": device, "resume": resume,
-            "init": init, "time_limit_s": time_limit}
+            "init": init, "time_limit_s": time_limit,
+            "max_steps": max_steps}
     cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None and k in names})
     try:
         path = run_train(cfg)
