@@ -14,13 +14,15 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
-import time
+import sys
+from pathlib import Path
 
 import torch
 
-import everybody as eb
-from everybody import render
+sys.path.insert(0, str(Path(__file__).parent))
+import everybody as eb  # noqa: E402
+from _timing import best_of  # noqa: E402
+from everybody import render  # noqa: E402
 
 
 def _scene(model, batch: int, size: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -37,14 +39,8 @@ def _scene(model, batch: int, size: int, seed: int = 0) -> tuple[torch.Tensor, t
 
 
 def _time(fn, repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
+    """Median wall time in ms."""
+    return best_of(fn, repeats, warmup) * 1e3
 
 
 def bench_soft(model, batch: int, size: int, repeats: int, cfg: render.SoftRenderConfig | None = None) -> dict:
