@@ -128,7 +128,13 @@ def test_head_only_p_step_matches_forward_and_moves(anny_coarse):
     for k in ("pose", "shape", "cam"):
         assert torch.allclose(a[k], plain[k], atol=1e-5) and torch.allclose(b[k], plain[k], atol=1e-5)
     assert not any(k.startswith("backbone.stages") for k in head.params)
-    assert set(head.params) == {f"{n}.{p}" for n in net.head_layer_names() for p in ("weight", "bias")}
+    # per-sample copies: the head layers, without the weights of the fixed-input layers
+    # (fine-tuned as output offsets by FixedInputAdam)
+    fixed = set(net.fixed_inputs(net.trunk(x)))
+    assert fixed == {"backbone.fc", "geo"} and set(head.fixed) == fixed
+    assert set(head.params) == {f"{n}.{p}" for n in net.head_layer_names() for p in ("weight", "bias")} - {
+        f"{n}.weight" for n in fixed
+    }
     assert len(head.params) < len(full.params)
     with pytest.raises(ValueError, match="trainable"):
         PerSampleRegressor(net, 2, trainable="some")
@@ -154,3 +160,43 @@ def test_head_only_p_step_samples_are_independent(anny_coarse):
     with torch.no_grad():
         plain = net(targets.proxy)
     assert not torch.allclose(plain["pose"], both.pose)
+
+
+def test_head_only_p_step_fixed_input_layers_match_weight_copies(anny_coarse):
+    """The fixed-input layers fine-tuned as output offsets (FixedInputAdam) give the same P-step
+    as per-sample weight copies of those layers stepped by torch's Adam."""
+    from everybody.regressor import Regressor, RegressorConfig
+
+    torch.manual_seed(0)
+    cfg = RegressorConfig(crop_size=32, channels=(8, 8, 16, 16), blocks=(1, 1, 1), head_channels=8,
+                          feature_dim=32, hidden_dim=32)  # fmt: skip
+    net = Regressor(cfg, mean_root=anny_coarse.upright_orient, mean_shape=anny_coarse.mean_shape(1)[0]).eval()
+    targets, _ = _camera_targets(anny_coarse, b=2)
+    targets.proxy = torch.randn(2, cfg.in_channels, 32, 32, generator=torch.Generator().manual_seed(1))
+    obj = Objective(anny_coarse)
+    pcfg = PStepConfig(iters=3, lr=1e-3, trainable="head")
+    fast, _, _ = p_step(PerSampleRegressor(net, 2, "head"), targets, obj, pcfg, use_shape_loss=False)
+    copies = PerSampleRegressor(net, 2, "head")
+    copies.net = _NoFixedInputs(net)
+    ref, _, _ = p_step(copies, targets, obj, pcfg, use_shape_loss=False)
+    assert not copies.fixed and "backbone.fc.weight" in copies.params
+    for a, b in ((fast.pose, ref.pose), (fast.shape, ref.shape), (fast.transl, ref.transl)):
+        assert torch.allclose(a, b, atol=1e-4), (a - b).abs().max()
+
+
+class _NoFixedInputs(torch.nn.Module):
+    """A Regressor that declares no fixed-input layers (every head weight gets per-sample copies)."""
+
+    def __init__(self, net: torch.nn.Module) -> None:
+        super().__init__()
+        self.inner = net
+        self.config = net.config
+
+    def trunk(self, x):
+        return self.inner.trunk(x)
+
+    def head(self, feats, weights=None, recorder=None):
+        return self.inner.head(feats, weights=weights, recorder=recorder)
+
+    def fixed_inputs(self, feats):
+        return {}

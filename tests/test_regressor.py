@@ -227,6 +227,35 @@ def test_proxy_statistics_and_trunk_head_split():
     assert not RegressorConfig.from_dict({"crop_size": 128}).proxy_features
 
 
+def test_weight_grad_recorder_matches_autograd():
+    """Head weight gradients from one batched product per layer (fc1, fc2 and dec are used three
+    times by the IEF loop) equal autograd's sum of outer products; bias gradients are autograd's."""
+    from everybody.regressor.model import WeightGradRecorder
+
+    torch.manual_seed(0)
+    net = small_regressor().eval()
+    feat = net.trunk(torch.randn(3, net.config.in_channels, net.config.crop_size, net.config.crop_size)).detach()
+    own = dict(net.named_parameters())
+    names = [f"{n}.{p}" for n in net.head_layer_names() for p in ("weight", "bias")]
+    base = {k: own[k].detach()[None].repeat(3, *([1] * own[k].ndim)) for k in names}
+    base = {k: v + 0.01 * torch.randn_like(v) for k, v in base.items()}
+
+    def loss(out: dict) -> torch.Tensor:
+        return sum((out[k] ** 2).sum() for k in ("pose6d", "shape", "cam"))
+
+    ref = {k: v.clone().requires_grad_() for k, v in base.items()}
+    loss(net.head(feat, weights=ref)).backward()
+    rec = WeightGradRecorder()
+    got = {k: v.clone().requires_grad_(not k.endswith(".weight")) for k, v in base.items()}
+    loss(net.head(feat, weights=got, recorder=rec)).backward()
+    grads = rec.weight_grads()
+    assert set(grads) == set(net.head_layer_names()) and rec.logs == {}
+    for k in names:
+        g = grads[k[: -len(".weight")]] if k.endswith(".weight") else got[k].grad
+        assert g.shape == ref[k].shape
+        assert torch.allclose(g, ref[k].grad, rtol=1e-4, atol=1e-6 * float(ref[k].grad.abs().max()) + 1e-9), k
+
+
 def test_vmap_functional_call_matches_plain_forwards():
     from torch.func import functional_call, stack_module_state, vmap
 

@@ -54,7 +54,7 @@ class LossWeights:
     shape: float = 2000.0
     pose_prior: float = 30.0
     shape_prior: float = 10.0
-    theta: float = 100.0
+    theta: float = 30.0
     cam_scale: float = 1.0
 
 

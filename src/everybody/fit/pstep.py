@@ -3,7 +3,8 @@
 Every sample of a batch gets its own copy of the pretrained weights, stacked along a new
 leading axis; one ``torch.func.vmap`` over ``functional_call`` evaluates all copies at once
 (convolutions become grouped ones), so there is no Python loop over images; a head-only
-P-step runs the head's per-sample linear layers as batched matrix products. Adam is
+P-step runs the head's per-sample linear layers as batched matrix products and keeps no
+weight copies for the layers whose input is fixed (``fixed_input_adam``). Adam is
 element-wise, so one optimiser over the stacked copies equals one optimiser per sample.
 BatchNorm and dropout stay in eval mode; the pretrained weights are restored for every
 new batch (each call starts from ``regressor``'s own weights).
@@ -16,9 +17,11 @@ from dataclasses import dataclass
 import torch
 from torch.func import functional_call, vmap
 
+from everybody.fit.fixed_input_adam import FixedInputAdam
 from everybody.fit.objective import Objective, Targets
 from everybody.fit.qstep import Theta, theta_distance
 from everybody.losses import camera_scale_positivity
+from everybody.regressor.model import WeightGradRecorder
 
 
 @dataclass
@@ -40,10 +43,18 @@ class PerSampleRegressor:
 
     ``trainable="all"``: every weight is copied and one ``vmap`` over ``functional_call``
     evaluates all copies. ``trainable="head"``: the regressor must provide ``trunk(x)``,
-    ``head(features, weights=None)`` (``forward(x) == head(trunk(x))``), ``head_layer_names()``
-    and ``trunk_parameters()``; only the head's linear layers are copied, the trunk runs once per
-    batch, and the head runs its per-sample layers as batched matrix products (several times
-    faster than vmap, whose per-sample weight gradients come out transposed and get copied).
+    ``head(features, weights=None, recorder=None)`` (``forward(x) == head(trunk(x))``),
+    ``head_layer_names()``, ``fixed_inputs(features)`` and ``trunk_parameters()``; the trunk
+    runs once per batch and only the head's linear layers are fine-tuned:
+
+    * the layers fed by the trunk alone (``fixed_inputs``: the feature fc, the statistics fc)
+      keep no weight copies: their input is fixed, so Adam on their weights reduces to a
+      per-sample output offset (``FixedInputAdam``, exact), stepped by ``step_fixed``;
+    * the other layers (the IEF loop) get per-sample copies, run as batched matrix products,
+      with weight gradients formed by a ``WeightGradRecorder`` (``finish_backward``).
+
+    ``p_step`` calls ``finish_backward`` after ``backward()`` and ``step_fixed`` after the
+    optimiser step.
     """
 
     def __init__(self, regressor: torch.nn.Module, batch_size: int, trainable: str = "all") -> None:
@@ -51,30 +62,42 @@ class PerSampleRegressor:
             raise ValueError(f"trainable {trainable!r}: expected 'all' or 'head'")
         self.net = regressor.eval()
         self.trainable = trainable
+        self.batch_size = batch_size
         if trainable == "all":
             names = [k for k, _ in regressor.named_parameters()]
         else:
             trunk = {n for n, _ in regressor.trunk_parameters()}
-            names = [f"{layer}.{p}" for layer in regressor.head_layer_names() for p in ("weight", "bias")]
-            rest = {n for n, _ in regressor.named_parameters()} - trunk - set(names)
+            layers = regressor.head_layer_names()
+            rest = {n for n, _ in regressor.named_parameters()} - trunk - {f"{n}.{p}" for n in layers for p in ("weight", "bias")}
             if rest:
                 raise ValueError(f"trainable 'head': parameters outside the trunk and the head layers: {sorted(rest)}")
+            names = [f"{n}.{p}" for n in layers for p in ("weight", "bias")]
         own = dict(regressor.named_parameters())
         self.buffers = {k: v.detach() for k, v in regressor.named_buffers()}
-        self.params = {
-            k: own[k].detach().unsqueeze(0).repeat(batch_size, *([1] * own[k].ndim)).requires_grad_() for k in names
-        }
+        self.params = {k: own[k].detach().unsqueeze(0).repeat(batch_size, *([1] * own[k].ndim)) for k in names}
+        for v in self.params.values():
+            v.requires_grad_()
+        self.fixed: dict[str, FixedInputAdam] = {}  # layer -> Adam state, made with the features
+        self._recorder: WeightGradRecorder | None = None
         self._cache: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def _features(self, x: torch.Tensor) -> torch.Tensor:
         if self._cache is None or self._cache[0] is not x:
             with torch.no_grad():
                 self._cache = (x, self.net.trunk(x))
+            if self.trainable == "head" and not self.fixed:
+                for name, f in self.net.fixed_inputs(self._cache[1]).items():
+                    self.fixed[name] = FixedInputAdam(f, self.params.pop(name + ".weight").shape[1])
+                for k, v in self.params.items():  # the IEF weights get their gradients from a recorder
+                    v.requires_grad_(not k.endswith(".weight"))
         return self._cache[1]
 
     def __call__(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         if self.trainable == "head":
-            return self.net.head(self._features(x), weights=self.params)
+            feats = self._features(x)
+            self._recorder = WeightGradRecorder() if torch.is_grad_enabled() else None
+            weights = self.params | {f"{k}.delta": st.delta for k, st in self.fixed.items()}
+            return self.net.head(feats, weights=weights, recorder=self._recorder)
         module, buffers = self.net, self.buffers
 
         def one(params: dict[str, torch.Tensor], xi: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -82,6 +105,34 @@ class PerSampleRegressor:
             return {k: v.squeeze(0) for k, v in out.items()}
 
         return vmap(one)(self.params, x)
+
+    def trainable_tensors(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """The tensors a torch optimiser steps (the fixed-input layers' weights are not among them)."""
+        if self.trainable == "head":
+            self._features(x)
+        return list(self.params.values())
+
+    def finish_backward(self) -> None:
+        """After ``backward()``: give the IEF layers' per-sample weights their gradients (one
+        batched product per layer, see ``WeightGradRecorder``); a no-op for ``trainable="all"``."""
+        if self._recorder is None:
+            return
+        for name, grad in self._recorder.weight_grads().items():
+            if name + ".weight" in self.params:
+                self.params[name + ".weight"].grad = grad
+        self._recorder = None
+
+    def step_fixed(self, opt: torch.optim.Optimizer, fresh: bool = False) -> None:
+        """Adam step of the fixed-input layers' weights with ``opt``'s lr / betas / eps (their
+        bias gradient is their output gradient); ``fresh``: ``opt`` is new, reset the moments."""
+        group = opt.param_groups[0]
+        for name, st in self.fixed.items():
+            if fresh:
+                st.reset()
+            st.betas, st.eps = tuple(group["betas"]), group["eps"]
+            grad = self.params[name + ".bias"].grad
+            if grad is not None:
+                st.step(grad, group["lr"])
 
 
 def _adam(params: list[torch.Tensor], lr: float) -> torch.optim.Optimizer:
@@ -117,10 +168,11 @@ def p_step(
     """
     cfg = config or PStepConfig()
     crop = model.net.config.crop_size
-    opt = optimizer or _adam(list(model.params.values()), cfg.lr)
+    x = targets.proxy
+    opt = optimizer or _adam(model.trainable_tensors(x), cfg.lr)
+    fresh = optimizer is None
     for group in opt.param_groups:
         group["lr"] = cfg.lr
-    x = targets.proxy
     for _ in range(cfg.iters):
         opt.zero_grad(set_to_none=True)
         pred = model(x)
@@ -130,7 +182,10 @@ def p_step(
         if theta_star is not None:
             total = total + objective.weights.theta * theta_distance(theta, theta_star)
         total.sum().backward()
+        model.finish_backward()
         opt.step()
+        model.step_fixed(opt, fresh)
+        fresh = False
     with torch.no_grad():
         pred = model(x)
         theta = predict_theta(pred, targets, crop)

@@ -219,6 +219,52 @@ def per_sample_linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     return _PerSampleLinear.apply(x, weight, bias)
 
 
+class _RecordedLinear(torch.autograd.Function):
+    """y_b = W_b x_b + c_b whose weight gradient is left to a ``WeightGradRecorder``: the
+    backward pass logs (x, dL/dy) and returns no gradient for W."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, w: Tensor, b: Tensor, log: list) -> Tensor:  # type: ignore[override]
+        ctx.save_for_backward(x, w)
+        ctx.log = log
+        return torch.baddbmm(b[:, :, None], w, x[:, :, None])[..., 0]
+
+    @staticmethod
+    def backward(ctx, g: Tensor):  # type: ignore[override]
+        x, w = ctx.saved_tensors
+        ctx.log.append((x, g))
+        gx = torch.bmm(g[:, None, :], w)[:, 0] if ctx.needs_input_grad[0] else None
+        return gx, None, g if ctx.needs_input_grad[2] else None, None
+
+
+class WeightGradRecorder:
+    """Weight gradients of per-sample linear layers, one batched matrix product per layer.
+
+    A layer used K times in a forward pass (the IEF loop runs fc1, fc2 and dec three times)
+    has the weight gradient ``sum_k g_k x_k^T``; autograd would form K outer products of
+    (B, out, in) and add them. Here each use logs (x_k, g_k) in the backward pass and
+    ``weight_grads`` forms ``G X^T`` once, with G (B, out, K) and X (B, in, K).
+    """
+
+    def __init__(self) -> None:
+        self.logs: dict[str, list[tuple[Tensor, Tensor]]] = {}
+
+    def linear(self, name: str, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+        """``per_sample_linear`` whose weight gradient this recorder collects under ``name``."""
+        return _RecordedLinear.apply(x, weight, bias, self.logs.setdefault(name, []))
+
+    def weight_grads(self) -> dict[str, Tensor]:
+        """{name: (B, out, in) gradient} of every layer used since the last call; clears the logs."""
+        out = {}
+        for name, log in self.logs.items():
+            if log:
+                xs = torch.stack([x for x, _ in log], 1)  # (B, K, in)
+                gs = torch.stack([g for _, g in log], 2)  # (B, out, K)
+                out[name] = torch.bmm(gs, xs)
+        self.logs = {}
+        return out
+
+
 class Regressor(nn.Module):
     """Proxy input -> body model parameters and weak camera (see the module docstring)."""
 
@@ -284,23 +330,36 @@ class Regressor(nn.Module):
         prefixes = ("backbone.stem", "backbone.stages", "backbone.reduce")
         return [(n, p) for n, p in self.named_parameters() if n.startswith(prefixes)]
 
-    def head(self, trunk_out: Tensor, weights: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
+    def head(
+        self,
+        trunk_out: Tensor,
+        weights: dict[str, Tensor] | None = None,
+        recorder: WeightGradRecorder | None = None,
+    ) -> dict[str, Tensor]:
         """Feature fc (+ proxy-statistics fc) and iterative error feedback from the mean parameters.
 
         weights: optional per-sample copies of the head's layers, ``"<layer>.weight"`` (B, out, in)
         and ``"<layer>.bias"`` (B, out) for every layer of ``head_layer_names()``: sample b is then
         computed with its own weights (batched matrix products, as the P-step needs).
+        A layer of ``fixed_inputs`` may come as ``"<layer>.delta"`` (B, out) instead of its
+        weight: it then computes ``W x + bias + delta`` with the shared pretrained W (delta =
+        the per-sample weight update times this fixed input, see ``fit.fixed_input_adam``).
+        recorder: with ``weights``, the weight gradients go to it instead of autograd (see
+        ``WeightGradRecorder``; the biases still get theirs from autograd).
         """
 
         def lin(name: str, x: Tensor) -> Tensor:
             if weights is None:
                 return self.get_submodule(name)(x)
-            return per_sample_linear(x, weights[name + ".weight"], weights[name + ".bias"])
+            b = weights[name + ".bias"]
+            if name + ".delta" in weights:
+                return torch.nn.functional.linear(x, self.get_submodule(name).weight) + b + weights[name + ".delta"]
+            w = weights[name + ".weight"]
+            if recorder is not None:
+                return recorder.linear(name, x, w, b)
+            return per_sample_linear(x, w, b)
 
-        if self.geo is None:
-            maps, stats = trunk_out, None
-        else:
-            maps, stats = trunk_out[:, :-NUM_PROXY_STATS], trunk_out[:, -NUM_PROXY_STATS:]
+        maps, stats = self._split_trunk(trunk_out)
         feat = torch.relu(lin("backbone.fc", maps))
         if stats is not None:
             feat = torch.cat([feat, torch.relu(lin("geo", stats))], 1)
@@ -310,6 +369,17 @@ class Regressor(nn.Module):
             h = torch.relu(lin("fc2", h))
             theta = theta + lin("dec", h)
         return self.split(theta)
+
+    def _split_trunk(self, trunk_out: Tensor) -> tuple[Tensor, Tensor | None]:
+        if self.geo is None:
+            return trunk_out, None
+        return trunk_out[:, :-NUM_PROXY_STATS], trunk_out[:, -NUM_PROXY_STATS:]
+
+    def fixed_inputs(self, trunk_out: Tensor) -> dict[str, Tensor]:
+        """{layer: (B, in) input}: the head layers fed by the trunk alone (their input does not
+        change while the head is fine-tuned)."""
+        maps, stats = self._split_trunk(trunk_out)
+        return {"backbone.fc": maps} | ({} if stats is None else {"geo": stats})
 
     def head_layer_names(self) -> list[str]:
         """The linear layers ``head`` uses, whose parameters are all the non-trunk ones."""
