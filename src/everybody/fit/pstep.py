@@ -62,7 +62,6 @@ class PerSampleRegressor:
             raise ValueError(f"trainable {trainable!r}: expected 'all' or 'head'")
         self.net = regressor.eval()
         self.trainable = trainable
-        self.batch_size = batch_size
         if trainable == "all":
             names = [k for k, _ in regressor.named_parameters()]
         else:
@@ -83,6 +82,8 @@ class PerSampleRegressor:
 
     def _features(self, x: torch.Tensor) -> torch.Tensor:
         if self._cache is None or self._cache[0] is not x:
+            if self.fixed:
+                raise ValueError("PerSampleRegressor: fine-tuned on one batch of inputs, got another one")
             with torch.no_grad():
                 self._cache = (x, self.net.trunk(x))
             if self.trainable == "head" and not self.fixed:

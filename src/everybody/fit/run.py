@@ -38,7 +38,7 @@ class FitConfig:
     method: Method = "omr"
     shape_loss: bool = True
     schedule: str = "5P4Q"
-    p_step: PStepConfig = field(default_factory=lambda: PStepConfig(iters=20, lr=2e-4, trainable="head"))
+    p_step: PStepConfig = field(default_factory=lambda: PStepConfig(iters=20, lr=1e-4, trainable="head"))
     q_step: QStepConfig = field(default_factory=lambda: QStepConfig(iters=20, lr=1e-2))
     smplify: SMPLifyConfig = field(default_factory=SMPLifyConfig)
     weights: LossWeights = field(default_factory=LossWeights)
