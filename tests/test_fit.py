@@ -140,17 +140,22 @@ def test_head_only_p_step_matches_forward_and_moves(anny_coarse):
         PerSampleRegressor(net, 2, trainable="some")
 
 
-def test_head_only_p_step_samples_are_independent(anny_coarse):
-    """Per-sample head layers (batched matrix products): item 0 in a batch equals item 0 alone."""
+def _small_head_problem(body):
+    """A small Regressor (seed 0), two camera targets with a random proxy input, an Objective."""
     from everybody.regressor import Regressor, RegressorConfig
 
     torch.manual_seed(0)
     cfg = RegressorConfig(crop_size=32, channels=(8, 8, 16, 16), blocks=(1, 1, 1), head_channels=8,
                           feature_dim=32, hidden_dim=32)  # fmt: skip
-    net = Regressor(cfg, mean_root=anny_coarse.upright_orient, mean_shape=anny_coarse.mean_shape(1)[0]).eval()
-    targets, _ = _camera_targets(anny_coarse, b=2)
+    net = Regressor(cfg, mean_root=body.upright_orient, mean_shape=body.mean_shape(1)[0]).eval()
+    targets, _ = _camera_targets(body, b=2)
     targets.proxy = torch.randn(2, cfg.in_channels, 32, 32, generator=torch.Generator().manual_seed(1))
-    obj = Objective(anny_coarse)
+    return net, targets, Objective(body)
+
+
+def test_head_only_p_step_samples_are_independent(anny_coarse):
+    """Per-sample head layers (batched matrix products): item 0 in a batch equals item 0 alone."""
+    net, targets, obj = _small_head_problem(anny_coarse)
     pcfg = PStepConfig(iters=4, lr=1e-3, trainable="head")
     both, _, _ = p_step(PerSampleRegressor(net, 2, "head"), targets, obj, pcfg, use_shape_loss=False)
     one_t = Targets(**{k: (v[:1] if isinstance(v, torch.Tensor) else v) for k, v in targets.__dict__.items()})
@@ -165,15 +170,7 @@ def test_head_only_p_step_samples_are_independent(anny_coarse):
 def test_head_only_p_step_fixed_input_layers_match_weight_copies(anny_coarse):
     """The fixed-input layers fine-tuned as output offsets (FixedInputAdam) give the same P-step
     as per-sample weight copies of those layers stepped by torch's Adam."""
-    from everybody.regressor import Regressor, RegressorConfig
-
-    torch.manual_seed(0)
-    cfg = RegressorConfig(crop_size=32, channels=(8, 8, 16, 16), blocks=(1, 1, 1), head_channels=8,
-                          feature_dim=32, hidden_dim=32)  # fmt: skip
-    net = Regressor(cfg, mean_root=anny_coarse.upright_orient, mean_shape=anny_coarse.mean_shape(1)[0]).eval()
-    targets, _ = _camera_targets(anny_coarse, b=2)
-    targets.proxy = torch.randn(2, cfg.in_channels, 32, 32, generator=torch.Generator().manual_seed(1))
-    obj = Objective(anny_coarse)
+    net, targets, obj = _small_head_problem(anny_coarse)
     pcfg = PStepConfig(iters=3, lr=1e-3, trainable="head")
     fast, _, _ = p_step(PerSampleRegressor(net, 2, "head"), targets, obj, pcfg, use_shape_loss=False)
     copies = PerSampleRegressor(net, 2, "head")
