@@ -177,6 +177,7 @@ def test_head_only_p_step_fixed_input_layers_match_weight_copies(anny_coarse):
     copies.net = _NoFixedInputs(net)
     ref, _, _ = p_step(copies, targets, obj, pcfg, use_shape_loss=False)
     assert not copies.fixed and "backbone.fc.weight" in copies.params
+    assert all(p.grad is None for p in net.parameters())  # the shared network gets no gradients
     for a, b in ((fast.pose, ref.pose), (fast.shape, ref.shape), (fast.transl, ref.transl)):
         assert torch.allclose(a, b, atol=1e-4), (a - b).abs().max()
 

@@ -352,8 +352,9 @@ class Regressor(nn.Module):
             if weights is None:
                 return self.get_submodule(name)(x)
             b = weights[name + ".bias"]
-            if name + ".delta" in weights:
-                return torch.nn.functional.linear(x, self.get_submodule(name).weight) + b + weights[name + ".delta"]
+            if name + ".delta" in weights:  # the shared weight stays frozen: detached
+                shared = self.get_submodule(name).weight.detach()
+                return torch.nn.functional.linear(x, shared) + b + weights[name + ".delta"]
             w = weights[name + ".weight"]
             if recorder is not None:
                 return recorder.linear(name, x, w, b)
