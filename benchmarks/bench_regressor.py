@@ -17,38 +17,14 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 
 def _dataset(root: Path, body, n: int, size: int = 256) -> None:
-    """Random Anny bodies in front of a camera: projected keypoints, a crude two-part mask, gt."""
-    from everybody.data.dataset import DatasetWriter
+    """Random Anny bodies in front of a camera: projected keypoints, a crude box mask, gt."""
+    from everybody.data.random_bodies import write_random_bodies
 
-    g = torch.Generator().manual_seed(0)
-    pose = torch.randn(n, 22, 3, generator=g) * 0.15
-    pose[:, 0] = body.upright_orient
-    shape = body.mean_shape(n) + 0.1 * torch.randn(n, 6, generator=g)
-    transl = torch.tensor([0.0, 0.0, 4.0]) + 0.2 * torch.randn(n, 3, generator=g)
-    K = torch.tensor([[400.0, 0, size / 2], [0, 400, size / 2], [0, 0, 1]])
-    with torch.no_grad():
-        out = body(pose, shape, transl)
-    uv = (out.joints[..., :2] / out.joints[..., 2:]) @ K[:2, :2].T + K[:2, 2]
-    with DatasetWriter(root) as w:
-        for i in range(n):
-            kp = torch.cat([uv[i], torch.full((17, 1), 2.0)], -1).numpy()
-            lo, hi = np.clip(kp[:, :2].min(0), 0, size - 1), np.clip(kp[:, :2].max(0), 0, size - 1)
-            mask = np.zeros((size, size), np.uint8)
-            mask[int(lo[1]) : int(hi[1]), int(lo[0]) : int(hi[0])] = 2
-            gt = dict(
-                joints3d=out.joints[i].numpy(),
-                vertices=out.vertices[i].numpy(),
-                rest_vertices=out.rest_vertices[i].numpy(),
-                body_model=body.id,
-                params=body.params_to_json(pose[i], shape[i], transl[i]),
-                K=K.numpy(),
-            )
-            w.add(f"im{i:04d}", kp, None, size, size, K=K.numpy(), mask=mask, gt=gt)
+    write_random_bodies(root, body, n, size, focal=400.0, pose_std=0.15, transl_std=0.2, seed=0)
 
 
 def main() -> None:

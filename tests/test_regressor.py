@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 import torch
 
@@ -292,36 +291,10 @@ def test_vmap_functional_call_matches_plain_forwards():
 
 def _write_tiny_dataset(root, body, n: int = 4, size: int = 128, with_gt: bool = True, seed: int = 0):
     """A tiny FORMAT.md dataset from random Anny bodies: projected keypoints, box masks, gt (coarse mesh)."""
-    from everybody.data.dataset import DatasetWriter
+    from everybody.data.random_bodies import write_random_bodies
 
-    g = torch.Generator().manual_seed(seed)
-    pose = torch.randn(n, 22, 3, generator=g) * 0.1
-    pose[:, 0] = body.upright_orient
-    shape = body.mean_shape(n) + 0.1 * torch.randn(n, 6, generator=g)
-    transl = torch.tensor([0.0, 0.0, 4.0]) + 0.1 * torch.randn(n, 3, generator=g)
-    K = torch.tensor([[200.0, 0, size / 2], [0, 200, size / 2], [0, 0, 1]])
-    with torch.no_grad():
-        out = body(pose, shape, transl)
-    uv = (out.joints[..., :2] / out.joints[..., 2:]) @ K[:2, :2].T + K[:2, 2]
-    with DatasetWriter(root) as w:
-        for i in range(n):
-            kp = torch.cat([uv[i], torch.full((17, 1), 2.0)], -1).numpy()
-            lo, hi = kp[:, :2].min(0), kp[:, :2].max(0)
-            mask = np.zeros((size, size), np.uint8)
-            x0, y0, x1, y1 = (int(v) for v in np.clip(np.concatenate([lo, hi]), 0, size - 1))
-            mask[y0:y1, x0:x1] = 2
-            mask[y0 : (y0 + y1) // 3, x0:x1] = 1
-            gt = None
-            if with_gt:
-                gt = dict(
-                    joints3d=out.joints[i].numpy(),
-                    vertices=out.vertices[i].numpy(),
-                    rest_vertices=out.rest_vertices[i].numpy(),
-                    body_model=body.id,
-                    params=body.params_to_json(pose[i], shape[i], transl[i]),
-                    K=K.numpy(),
-                )
-            w.add(f"im{i:03d}", kp, None, size, size, K=K.numpy(), mask=mask, gt=gt)
+    write_random_bodies(root, body, n, size, focal=200.0, pose_std=0.1, transl_std=0.1, seed=seed, with_gt=with_gt,
+                        head_band=True)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
