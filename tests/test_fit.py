@@ -138,6 +138,8 @@ def test_head_only_p_step_matches_forward_and_moves(anny_coarse):
     assert len(head.params) < len(full.params)
     with pytest.raises(ValueError, match="trainable"):
         PerSampleRegressor(net, 2, trainable="some")
+    with pytest.raises(ValueError, match="lacks trunk, head"):
+        PerSampleRegressor(torch.nn.Linear(2, 2), 2, trainable="head")
 
 
 def _small_head_problem(body):

@@ -38,6 +38,9 @@ class PStepConfig:
     trainable: str = "all"
 
 
+_HEAD_API = ("trunk", "head", "head_layer_names", "fixed_inputs", "trunk_parameters")
+
+
 class PerSampleRegressor:
     """B independent copies of a regressor's (trainable) weights, evaluated in one batched call.
 
@@ -65,6 +68,11 @@ class PerSampleRegressor:
         if trainable == "all":
             names = [k for k, _ in regressor.named_parameters()]
         else:
+            missing = [m for m in _HEAD_API if not callable(getattr(regressor, m, None))]
+            if missing:
+                raise ValueError(
+                    f"trainable 'head': {type(regressor).__name__} lacks {', '.join(missing)}; use trainable='all'"
+                )
             trunk = {n for n, _ in regressor.trunk_parameters()}
             layers = regressor.head_layer_names()
             rest = {n for n, _ in regressor.named_parameters()} - trunk - {f"{n}.{p}" for n in layers for p in ("weight", "bias")}
