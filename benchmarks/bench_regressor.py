@@ -20,13 +20,6 @@ from pathlib import Path
 import torch
 
 
-def _dataset(root: Path, body, n: int, size: int = 256) -> None:
-    """Random Anny bodies in front of a camera: projected keypoints, a crude box mask, gt."""
-    from everybody.data.random_bodies import write_random_bodies
-
-    write_random_bodies(root, body, n, size, focal=400.0, pose_std=0.15, transl_std=0.2, seed=0)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
@@ -37,6 +30,7 @@ def main() -> None:
 
     import everybody as eb
     from everybody import regressor
+    from everybody.data.random_bodies import write_random_bodies
     from everybody.regressor.model import Regressor
 
     train_mod = sys.modules["everybody.regressor.train"]  # the module (``regressor.train`` is the function)
@@ -67,7 +61,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "bench"
-        _dataset(root, body, 2 * B)
+        write_random_bodies(root, body, 2 * B, 256, focal=400.0, pose_std=0.15, transl_std=0.2, seed=0)
         cfg = regressor.TrainConfig(data=(str(root),), out=str(Path(tmp) / "x.pt"), batch_size=B, progress=False)
         data = train_mod.load_train_data(cfg.data, reg.config, body)
         reg.train()

@@ -39,7 +39,8 @@ def write_random_bodies(
     g = torch.Generator().manual_seed(seed)
     pose = body.zero_pose(n) + pose_std * torch.randn(n, body.num_joints, 3, generator=g)
     pose[:, 0] = body.upright_orient
-    shape = body.mean_shape(n) + 0.1 * torch.randn(n, body.mean_shape(1).shape[1], generator=g)
+    shape = body.mean_shape(n)
+    shape = shape + 0.1 * torch.randn(shape.shape, generator=g)
     transl = torch.tensor([0.0, 0.0, 4.0]) + transl_std * torch.randn(n, 3, generator=g)
     K = torch.tensor([[focal, 0.0, size / 2], [0.0, focal, size / 2], [0.0, 0.0, 1.0]])
     with torch.no_grad():

@@ -23,16 +23,16 @@ _CHUNK = 1 << 22  # elements of the (samples, out, in) block evaluated at once
 class FixedInputAdam:
     """Adam state of one layer for B samples. f: (B, in) the fixed input; out: output size.
 
-    ``delta`` (B, out) is the layer's output offset ``(W_t - W_0) f``; ``step(a, lr)`` applies
-    one Adam step given ``a`` (B, out) = dL/dy. betas / eps as in ``torch.optim.Adam``.
+    ``delta`` (B, out) is the layer's output offset ``(W_t - W_0) f``; ``step(a, lr, betas,
+    eps)`` applies one Adam step given ``a`` (B, out) = dL/dy, with ``torch.optim.Adam``'s
+    hyper-parameters.
     """
 
-    def __init__(self, f: torch.Tensor, out: int, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+    def __init__(self, f: torch.Tensor, out: int) -> None:
         if f.ndim != 2:
             raise ValueError(f"f: expected (B, in) fixed layer inputs, got {tuple(f.shape)}")
         self.f_abs = f.detach().abs()
         self.f_sq = self.f_abs * self.f_abs
-        self.betas, self.eps = betas, eps
         self.delta = f.new_zeros(f.shape[0], out)
         self.reset()
 
@@ -42,20 +42,22 @@ class FixedInputAdam:
         self.v = torch.zeros_like(self.delta)
         self.t = 0
 
-    def step(self, a: torch.Tensor, lr: float) -> None:
-        b1, b2 = self.betas
+    def step(
+        self, a: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8
+    ) -> None:
+        b1, b2 = betas
         self.t += 1
         self.m.mul_(b1).add_(a, alpha=1.0 - b1)
         self.v.mul_(b2).addcmul_(a, a, value=1.0 - b2)
         s = (self.v / (1.0 - b2**self.t)).sqrt_()  # (B, out): sqrt(V_r / c2)
-        self.delta.addcmul_(self.m, self._row_sums(s), value=-lr / (1.0 - b1**self.t))
+        self.delta.addcmul_(self.m, self._row_sums(s, eps), value=-lr / (1.0 - b1**self.t))
 
-    def _row_sums(self, s: torch.Tensor) -> torch.Tensor:
+    def _row_sums(self, s: torch.Tensor, eps: float) -> torch.Tensor:
         """(B, out): sum_c f_c^2 / (s_r |f_c| + eps), in chunks of samples."""
         B, out = s.shape
         n = max(1, _CHUNK // max(1, out * self.f_abs.shape[1]))
         res = torch.empty_like(s)
         for i in range(0, B, n):
-            den = torch.mul(s[i : i + n, :, None], self.f_abs[i : i + n, None, :]).add_(self.eps)
+            den = torch.mul(s[i : i + n, :, None], self.f_abs[i : i + n, None, :]).add_(eps)
             res[i : i + n] = torch.div(self.f_sq[i : i + n, None, :], den, out=den).sum(-1)
         return res

@@ -74,16 +74,15 @@ class PerSampleRegressor:
                     f"trainable 'head': {type(regressor).__name__} lacks {', '.join(missing)}; use trainable='all'"
                 )
             trunk = {n for n, _ in regressor.trunk_parameters()}
-            layers = regressor.head_layer_names()
-            rest = {n for n, _ in regressor.named_parameters()} - trunk - {f"{n}.{p}" for n in layers for p in ("weight", "bias")}
+            names = [f"{layer}.{p}" for layer in regressor.head_layer_names() for p in ("weight", "bias")]
+            rest = {n for n, _ in regressor.named_parameters()} - trunk - set(names)
             if rest:
                 raise ValueError(f"trainable 'head': parameters outside the trunk and the head layers: {sorted(rest)}")
-            names = [f"{n}.{p}" for n in layers for p in ("weight", "bias")]
         own = dict(regressor.named_parameters())
         self.buffers = {k: v.detach() for k, v in regressor.named_buffers()}
         self.params = {k: own[k].detach().unsqueeze(0).repeat(batch_size, *([1] * own[k].ndim)) for k in names}
-        for v in self.params.values():
-            v.requires_grad_()
+        for k, v in self.params.items():  # head: the weights get their gradients from a recorder
+            v.requires_grad_(trainable == "all" or not k.endswith(".weight"))
         self.fixed: dict[str, FixedInputAdam] = {}  # layer -> Adam state, made with the features
         self._recorder: WeightGradRecorder | None = None
         self._cache: tuple[torch.Tensor, torch.Tensor] | None = None
@@ -97,8 +96,6 @@ class PerSampleRegressor:
             if self.trainable == "head" and not self.fixed:
                 for name, f in self.net.fixed_inputs(self._cache[1]).items():
                     self.fixed[name] = FixedInputAdam(f, self.params.pop(name + ".weight").shape[1])
-                for k, v in self.params.items():  # the IEF weights get their gradients from a recorder
-                    v.requires_grad_(not k.endswith(".weight"))
         return self._cache[1]
 
     def __call__(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -127,21 +124,22 @@ class PerSampleRegressor:
         if self._recorder is None:
             return
         for name, grad in self._recorder.weight_grads().items():
-            if name + ".weight" in self.params:
-                self.params[name + ".weight"].grad = grad
+            self.params[name + ".weight"].grad = grad
         self._recorder = None
 
-    def step_fixed(self, opt: torch.optim.Optimizer, fresh: bool = False) -> None:
+    def reset_fixed(self) -> None:
+        """Forget the fixed-input layers' Adam moments (a new optimiser; their weights are kept)."""
+        for st in self.fixed.values():
+            st.reset()
+
+    def step_fixed(self, opt: torch.optim.Optimizer) -> None:
         """Adam step of the fixed-input layers' weights with ``opt``'s lr / betas / eps (their
-        bias gradient is their output gradient); ``fresh``: ``opt`` is new, reset the moments."""
+        bias gradient is their output gradient)."""
         group = opt.param_groups[0]
         for name, st in self.fixed.items():
-            if fresh:
-                st.reset()
-            st.betas, st.eps = tuple(group["betas"]), group["eps"]
             grad = self.params[name + ".bias"].grad
             if grad is not None:
-                st.step(grad, group["lr"])
+                st.step(grad, group["lr"], tuple(group["betas"]), group["eps"])
 
 
 def _adam(params: list[torch.Tensor], lr: float) -> torch.optim.Optimizer:
@@ -178,8 +176,10 @@ def p_step(
     cfg = config or PStepConfig()
     crop = model.net.config.crop_size
     x = targets.proxy
-    opt = optimizer or _adam(model.trainable_tensors(x), cfg.lr)
-    fresh = optimizer is None
+    opt = optimizer
+    if opt is None:
+        opt = _adam(model.trainable_tensors(x), cfg.lr)
+        model.reset_fixed()
     for group in opt.param_groups:
         group["lr"] = cfg.lr
     for _ in range(cfg.iters):
@@ -193,8 +193,7 @@ def p_step(
         total.sum().backward()
         model.finish_backward()
         opt.step()
-        model.step_fixed(opt, fresh)
-        fresh = False
+        model.step_fixed(opt)
     with torch.no_grad():
         pred = model(x)
         theta = predict_theta(pred, targets, crop)
