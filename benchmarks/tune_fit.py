@@ -1,7 +1,7 @@
 """Fit settings on a validation split: one fit + eval per named override set; prints JSON.
 
 Each override set changes the default ``FitConfig``: ``p_lr``, ``q_lr``, ``p_iters``, ``q_iters``,
-``sigma`` (L_shape blur, px^2), ``w_<term>`` (a ``LossWeights`` field) or any ``FitConfig`` field
+``sigma`` (L_shape blur, px^2), ``r_<field>`` (a ``RenderSettings`` field), ``w_<term>`` (a ``LossWeights`` field) or any ``FitConfig`` field
 (``method``, ``shape_loss``, ``schedule``, ``mask_crop``, ...). This is how the README's tuning
 table was made (validation seeds 201 obese / 202 standard, never the test seeds):
 
@@ -33,6 +33,8 @@ def override(cfg, key: str, value):
         return replace(cfg, q_step=replace(cfg.q_step, iters=value))
     if key == "sigma":
         return replace(cfg, render=replace(cfg.render, sigma=value))
+    if key.startswith("r_"):
+        return replace(cfg, render=replace(cfg.render, **{key[2:]: value}))
     if key.startswith("w_"):
         return replace(cfg, weights=replace(cfg.weights, **{key[2:]: value}))
     return replace(cfg, **{key: value})

@@ -236,6 +236,45 @@ def test_gradcheck_soft_masks_and_silhouette():
     assert torch.autograd.gradcheck(sil, (pix,), eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
 
 
+def test_edge_neighbours():
+    from everybody.render.pairs import edge_neighbours
+
+    # faces 0 and 1 share edge 0-2 (opposite directions), face 2 shares 0-1 with face 0,
+    # face 3 repeats edge 1->2 in face 0's direction (inconsistent winding: no neighbour)
+    faces = torch.tensor([[0, 1, 2], [0, 2, 3], [1, 0, 4], [1, 2, 5]])
+    assert edge_neighbours(faces).tolist() == [[2, -1, 1], [0, -1, -1], [0, -1, -1], [-1, -1, -1]]
+    assert edge_neighbours(torch.zeros(0, 3, dtype=torch.long)).shape == (0, 3)
+
+
+def test_internal_edges_leave_no_groove():
+    # one quad of two triangles: the shared diagonal is internal
+    pix, dep, faces, parts = quads([(4, 4, 20, 28)], [5.0], [1])
+    inner = (slice(6, 26), slice(6, 18))  # rows / columns at least 2 px inside the quad
+    for merge, lo, hi in ((True, 0.99, 1.0), (False, 0.7, 0.85)):
+        cfg = render.SoftRenderConfig(sigma=0.2, merge_internal_edges=merge)
+        sil = render.soft_silhouette(pix, dep, faces, (32, 32), config=cfg)
+        probs = render.soft_part_masks(pix, dep, faces, parts, (32, 32), config=cfg)
+        assert lo <= float(sil[0][inner].min()) <= hi, merge
+        assert torch.allclose(probs.sum(1), sil, atol=1e-5)
+    # the outer boundary is blurred as before
+    on = render.soft_silhouette(pix, dep, faces, (32, 32), sigma=0.2)
+    off = render.soft_silhouette(pix, dep, faces, (32, 32), config=render.SoftRenderConfig(sigma=0.2, merge_internal_edges=False))
+    assert torch.allclose(on[0, 10:20, :3], off[0, 10:20, :3], atol=1e-6) and float(on[0, 10:20, 3].max()) < 0.6
+
+
+def test_gradcheck_with_merged_internal_edges():
+    pix, dep, faces, parts = _tiny_scene()
+    pix.requires_grad_()
+    dep.requires_grad_()
+    cfg = render.SoftRenderConfig(sigma=1.0, gamma=0.1, chunk_pairs=37)
+    assert cfg.cull_backfaces and cfg.merge_internal_edges
+
+    def masks(p, d):
+        return render.soft_part_masks(p, d, faces, parts, (10, 13), config=cfg)
+
+    assert torch.autograd.gradcheck(masks, (pix, dep), eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
+
+
 def test_depth_softmax_one_pass_equals_max_pass(monkeypatch):
     """The fixed-offset weights (one pass) and the per-pixel-maximum ones give the same masks and
     gradients; a gamma too small for the one-pass range takes the second path and stays finite."""

@@ -38,6 +38,7 @@ import torch
 
 from everybody.body.base import BodyModel, BodyOutput, check_inputs
 from everybody.body.parts import NUM_PARTS, bone_to_part
+from everybody.body.surface import fit_normal_offsets, inflate
 
 ANNY_BODY_JOINTS: tuple[str, ...] = (
     "root", "spine05", "spine04", "spine03", "spine02", "spine01", "neck01", "head",
@@ -138,6 +139,8 @@ class AnnyBody(BodyModel):
         self.register_buffer("face_parts", face_parts_from_vertices(self.faces, vparts))
         self.register_buffer("upright", torch.tensor(UPRIGHT_ORIENT, dtype=torch.float32))
         self.register_buffer("coco_regressor", self._coco_weights(raw))
+        offsets = fitted_surface_offsets(topology, self.local_changes) if "collapse" in topology else None
+        self.register_buffer("surface_offsets", offsets)
 
     # -- construction helpers -------------------------------------------------------------
     def _coco_weights(self, raw: torch.nn.Module) -> torch.Tensor:
@@ -170,6 +173,13 @@ class AnnyBody(BodyModel):
         ref = self.coco_regressor
         self._raw[0] = _raw_anny(self.topology, self.local_changes, ref.dtype, ref.device)
         return out
+
+    def render_vertices(self, vertices: torch.Tensor) -> torch.Tensor:
+        """Posed vertices to rasterise: decimated topologies are moved along their normals by
+        offsets fitted to the full surface (``fitted_surface_offsets``), the full one as is."""
+        if self.surface_offsets is None:
+            return vertices
+        return inflate(vertices, self.faces, self.surface_offsets)
 
     def mean_shape(self, batch_size: int = 1) -> torch.Tensor:
         s = torch.zeros(batch_size, self.num_shape, dtype=self.coco_regressor.dtype, device=self.coco_regressor.device)
@@ -307,3 +317,30 @@ def fitted_coco_regressor(topology: str, local_changes: tuple[str, ...] = (), n_
     np.save(tmp, w.numpy())
     os.replace(tmp, path)
     return w
+
+
+def fitted_surface_offsets(topology: str, local_changes: tuple[str, ...] = (), n_samples: int = 16) -> torch.Tensor:
+    """(N,) metres along the vertex normals that put a decimated topology on the full surface.
+
+    ``everybody.body.surface.fit_normal_offsets`` in the rest pose of ``n_samples`` random
+    phenotypes (local blendshapes at 0), averaged. Without it the decimated mesh's
+    silhouettes are about 1.6 % smaller than the full mesh's. Cached in ``cache_dir()``.
+    """
+    path = cache_dir() / f"surface_offsets_{anny_version()}_{topology}.npy"
+    if path.exists():
+        return torch.from_numpy(np.load(path))
+    full = AnnyBody(FULL_TOPOLOGY, local_changes)
+    coarse_raw = _raw_anny(topology, tuple(local_changes))
+    faces = coarse_raw.faces.detach().long()
+    g = torch.Generator().manual_seed(0)
+    shape = torch.zeros(n_samples, full.num_shape)
+    shape[:, : len(PHENOTYPES)] = torch.rand(n_samples, len(PHENOTYPES), generator=g)
+    with torch.no_grad():
+        rest_full = full.rest_vertices(shape)
+        _, p, lc, fa = coarse_raw.get_tensor_inputs(None, shape[:, : len(PHENOTYPES)], None, None)
+        rest_coarse = coarse_raw.get_rest_vertices(coarse_raw._get_phenotype_blendshape_coefficients(p, lc, fa))
+        offsets = torch.stack([fit_normal_offsets(rest_coarse[i], faces, rest_full[i]) for i in range(n_samples)]).mean(0)
+    tmp = path.with_suffix(".tmp.npy")
+    np.save(tmp, offsets.float().numpy())
+    os.replace(tmp, path)
+    return offsets.float()

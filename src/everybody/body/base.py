@@ -62,6 +62,10 @@ class BodyModel(nn.Module):
     def forward(self, pose: torch.Tensor, shape: torch.Tensor, transl: torch.Tensor | None = None) -> BodyOutput:
         raise NotImplementedError
 
+    def render_vertices(self, vertices: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) posed vertices as they should be rasterised for masks (default: as is)."""
+        return vertices
+
     def full(self) -> BodyModel:
         """The same model on its full-resolution topology (itself when already full)."""
         return self

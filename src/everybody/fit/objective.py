@@ -64,6 +64,7 @@ class RenderSettings:
 
     sigma: float = 0.2  # px^2, SoftRas blur (a wider blur inflates thin parts at crop resolution)
     gamma: float = 1e-2  # depth softmax temperature
+    surface_offsets: bool = True  # render a decimated loss mesh moved onto the full surface
 
 
 @dataclass
@@ -99,7 +100,8 @@ class Objective:
             "shape_prior": self.shape_prior(shape),
         }
         if use_shape_loss and targets.masks is not None:
-            vpix, vdepth = render.project_perspective(out.vertices, targets.K_crop)
+            verts = self.body.render_vertices(out.vertices) if self.render.surface_offsets else out.vertices
+            vpix, vdepth = render.project_perspective(verts, targets.K_crop)
             size = targets.masks.shape[-2:]
             soft = render.soft_part_masks(
                 vpix, vdepth, self.body.faces, self.body.face_parts, tuple(size),

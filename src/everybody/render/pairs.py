@@ -66,6 +66,27 @@ class FaceSelection:
     area: torch.Tensor
 
 
+def edge_neighbours(faces: torch.Tensor) -> torch.Tensor:
+    """(F, 3) long: the face across edge k (vertices k -> k + 1) of every face, -1 if none.
+
+    A neighbour is a face holding the reversed edge (k + 1 -> k), as in a consistently
+    oriented mesh; an edge with no reversed twin (boundary, flipped or non-manifold faces)
+    gets -1.
+    """
+    f = faces.to(torch.long)
+    if f.numel() == 0:
+        return torch.full_like(f, -1)
+    a, b = f, f.roll(-1, 1)  # edge k: a[:, k] -> b[:, k]
+    n = int(f.max()) + 1
+    key = (a * n + b).reshape(-1)
+    twin = (b * n + a).reshape(-1)
+    order = torch.argsort(key)
+    sk = key[order]
+    pos = torch.searchsorted(sk, twin).clamp_max(sk.numel() - 1)
+    nb = torch.where(sk[pos] == twin, torch.div(order[pos], 3, rounding_mode="floor"), -1)
+    return nb.view(-1, 3)
+
+
 def twice_area(xy: torch.Tensor) -> torch.Tensor:
     """(...,) cross(p1 - p0, p2 - p0) of (..., 3, 2) triangles."""
     return (xy[..., 1, 0] - xy[..., 0, 0]) * (xy[..., 2, 1] - xy[..., 0, 1]) - (

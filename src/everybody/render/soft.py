@@ -21,6 +21,14 @@ Model (per face j and pixel centre q; pixel conventions as in ``everybody.render
 * Faces with a vertex at depth <= near, zero-area faces and (by default) back faces,
   which wind clockwise on screen, are dropped; for a closed mesh the front faces alone
   cover the silhouette and the visible surface.
+* Internal edges (``merge_internal_edges``, default): for a pixel inside face j, ``d`` is the
+  distance to the nearest edge of j that is not shared with another rendered face, so a
+  mesh's interior is covered (``S`` = 1) instead of dipping to 0.75 along every edge
+  between two faces; outside a face all its edges count, as before. At a part boundary
+  the pixel's own face then dominates the depth softmax (2:1 on the edge itself). On
+  Anny's decimated mesh in a 128 px crop (sigma 0.2), plain per-face coverage leaves the
+  eroded interior at S = 0.89 on average, and L_shape of the true body is lower for
+  thinner bodies (README, "The soft renderer's interior").
 
 Known behaviour (as in SoftRas): the depth softmax lets an occluding part win wherever its
 D_j is not negligible, so over an occluded part it reaches up to about d_max beyond its
@@ -64,6 +72,11 @@ class SoftRenderConfig:
     chunk_pairs: face-pixel pairs processed at once (memory / cache trade-off).
     near: faces with a vertex at depth <= near are dropped.
     cull_backfaces: drop faces winding clockwise on screen (exact for closed meshes, halves work).
+    merge_internal_edges: with ``cull_backfaces``, inside a face only its silhouette edges
+        count for ``d``: an edge shared with another rendered face does not blur the
+        interior. Without it every internal edge leaves a groove (``S = 0.75`` on the edge),
+        which on a coarse mesh at fitting resolution covers about half the interior and
+        biases L_shape (see the module notes).
     """
 
     sigma: float = 1.0
@@ -72,6 +85,7 @@ class SoftRenderConfig:
     chunk_pairs: int = 1 << 15
     near: float = 1e-4
     cull_backfaces: bool = True
+    merge_internal_edges: bool = True
 
     @property
     def blur_radius(self) -> float:
@@ -114,6 +128,7 @@ class _Plan:
     base: torch.Tensor  # (S,) compact index of each span's first pixel among the active pixels
     pbase: torch.Tensor  # (S,) the same into the (6, n_active) part accumulator
     active: torch.Tensor  # (n_active,) flat (B, H, W) index of every pixel some pair touches
+    pen: torch.Tensor | None  # (3, S) added to d_k^2 / sigma of merged internal edges inside the face
     batch: int
     npix: int  # B * H * W
     _targets: torch.Tensor | None = None
@@ -239,6 +254,9 @@ def _prepare(
             torch.tensor([c[1] - c[0] for c in spans.chunks], dtype=torch.long, device=sf.device),
         )
         active, cbase = _active_pixels(start, widths, B * H * W)
+        pen = None
+        if cfg.merge_internal_edges and cfg.cull_backfaces and sel.keep.numel():
+            pen = _internal_edge_penalty(sel, faces, B).index_select(1, sf).to(pix.dtype)
         plan = _Plan(
             spans=spans,
             v=(spans.row - sel.y0.index_select(0, sf)).to(pix.dtype) + 0.5,
@@ -246,10 +264,27 @@ def _prepare(
             base=cbase,
             pbase=part * active.numel() + cbase,
             active=active,
+            pen=pen,
             batch=B,
             npix=B * H * W,
         )
     return table, plan
+
+
+_INTERNAL_PEN = 1e3  # in units of d^2 / sigma: D = 1 to float precision once x > 40
+
+
+def _internal_edge_penalty(sel: P.FaceSelection, faces: torch.Tensor, batch: int) -> torch.Tensor:
+    """(3, K) ``_INTERNAL_PEN`` on the edges of the selected faces whose neighbour (across the
+    edge) is rendered too, 0 elsewhere."""
+    F = faces.shape[0]
+    nb = P.edge_neighbours(faces.to(sel.keep.device))  # (F, 3)
+    rendered = torch.zeros(batch * F, dtype=torch.bool, device=sel.keep.device)
+    rendered[sel.keep] = True
+    local = sel.keep - sel.batch * F
+    n = nb.index_select(0, local)  # (K, 3)
+    ok = (n >= 0) & rendered[(sel.batch[:, None] * F + n.clamp_min(0))]
+    return ok.T.to(torch.float32) * _INTERNAL_PEN
 
 
 def _span_coef(table: torch.Tensor, plan: _Plan) -> tuple[torch.Tensor, torch.Tensor]:
@@ -325,8 +360,11 @@ class _SoftRaster(torch.autograd.Function):
             idx = _chunk_index(plan.base, s0, s1, w)
             lin = _linear_terms(aff, cst, _column_centres(w, dt, dev))
             n, _, ov, d2k = _geometry(lin, cst)
+            nmin = n.amin(0)
+            if plan.pen is not None:  # inside the face, merged internal edges are far away
+                d2k = d2k.addcmul_(plan.pen[:, None, s0:s1], (nmin > 0).to(dt)[None])
             dmin = d2k.amin(0)
-            x = torch.copysign(dmin, n.amin(0))  # s d^2 / sigma, (w, sp)
+            x = torch.copysign(dmin, nmin)  # s d^2 / sigma, (w, sp)
             # one-hot of the nearest edge (the first one on ties), its N and overshoot
             sel = torch.empty_like(d2k)
             torch.eq(d2k[0], dmin, out=sel[0])
