@@ -25,6 +25,8 @@ def override(cfg, key: str, value):
     """FitConfig with one override applied (see the module docstring for the keys)."""
     if key == "p_lr":
         return replace(cfg, p_step=replace(cfg.p_step, lr=value))
+    if key == "p_shape_lr_scale":
+        return replace(cfg, p_step=replace(cfg.p_step, shape_lr_scale=value))
     if key == "q_lr":
         return replace(cfg, q_step=replace(cfg.q_step, lr=value))
     if key == "p_iters":

@@ -184,6 +184,28 @@ def test_head_only_p_step_fixed_input_layers_match_weight_copies(anny_coarse):
         assert torch.allclose(a, b, atol=1e-4), (a - b).abs().max()
 
 
+def test_shape_lr_scale_multiplies_the_shape_rows_step_only(anny_coarse):
+    """One Adam step with shape_lr_scale k moves the output layer's shape rows k times as far
+    as with k = 1 and leaves every other weight's step unchanged."""
+    net, targets, obj = _small_head_problem(anny_coarse)
+    steps = {}
+    for k in (1.0, 3.0):
+        model = PerSampleRegressor(net, 2, "head")
+        before = {n: t.detach().clone() for n, t in model.params.items()}
+        p_step(model, targets, obj, PStepConfig(iters=1, lr=1e-3, trainable="head", shape_lr_scale=k), use_shape_loss=False)
+        steps[k] = {n: t.detach() - before[n] for n, t in model.params.items()}
+    c = net.config
+    rows = slice(c.num_joints * 6, c.num_joints * 6 + c.num_shape)
+    for name in ("dec.weight", "dec.bias"):
+        one, three = steps[1.0][name], steps[3.0][name]
+        assert one[:, rows].abs().max() > 0
+        assert torch.allclose(three[:, rows], 3.0 * one[:, rows], atol=1e-7)
+        rest = torch.ones(one.shape[1], dtype=torch.bool)
+        rest[rows] = False
+        assert torch.allclose(three[:, rest], one[:, rest], atol=1e-7)
+    assert torch.allclose(steps[3.0]["fc1.weight"], steps[1.0]["fc1.weight"], atol=1e-7)
+
+
 class _NoFixedInputs(torch.nn.Module):
     """A Regressor that declares no fixed-input layers (every head weight gets per-sample copies)."""
 

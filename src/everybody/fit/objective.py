@@ -62,7 +62,7 @@ class LossWeights:
 class RenderSettings:
     """Soft-renderer settings for L_shape (crop resolution is in ``Targets``)."""
 
-    sigma: float = 0.2  # px^2, SoftRas blur (a wider blur inflates thin parts at crop resolution)
+    sigma: float = 0.05  # px^2, SoftRas blur (a wider one biases L_shape to thin bodies, README)
     gamma: float = 1e-2  # depth softmax temperature
     surface_offsets: bool = True  # render a decimated loss mesh moved onto the full surface
 

@@ -31,11 +31,14 @@ class PStepConfig:
     ``trainable``: "all" fine-tunes every weight (EFT's practice); "head" fine-tunes the
     layers after the convolutional trunk (feature fc + iterative regression head) and
     computes the trunk once per batch, which is several times faster on a CPU.
+    ``shape_lr_scale``: the steps of the output layer's rows that decode the shape
+    (``dec``, head mode) are multiplied by this (1 = one lr for all weights, the paper).
     """
 
     iters: int = 20
     lr: float = 1e-6
     trainable: str = "all"
+    shape_lr_scale: float = 1.0
 
 
 _HEAD_API = ("trunk", "head", "head_layer_names", "fixed_inputs", "trunk_parameters")
@@ -127,6 +130,27 @@ class PerSampleRegressor:
             self.params[name + ".weight"].grad = grad
         self._recorder = None
 
+    def _shape_slice(self) -> slice:
+        c = getattr(self.net, "config", None)
+        if "dec.weight" not in self.params or not hasattr(c, "num_shape"):
+            raise ValueError(
+                f"shape_lr_scale: {type(self.net).__name__} has no 'dec' output layer with a known "
+                "shape slice; use shape_lr_scale=1"
+            )
+        return slice(c.num_joints * 6, c.num_joints * 6 + c.num_shape)
+
+    def shape_rows(self) -> list[torch.Tensor]:
+        """Copies of the output layer's rows that decode the shape (weight, bias)."""
+        r = self._shape_slice()
+        return [self.params["dec.weight"][:, r].detach().clone(), self.params["dec.bias"][:, r].detach().clone()]
+
+    def scale_shape_step(self, old: list[torch.Tensor], scale: float) -> None:
+        """Multiply the last step of the shape rows by ``scale``."""
+        r = self._shape_slice()
+        with torch.no_grad():
+            for t, o in zip((self.params["dec.weight"], self.params["dec.bias"]), old, strict=True):
+                t[:, r] = o + scale * (t[:, r] - o)
+
     def reset_fixed(self) -> None:
         """Forget the fixed-input layers' Adam moments (a new optimiser; their weights are kept)."""
         for st in self.fixed.values():
@@ -192,8 +216,11 @@ def p_step(
             total = total + objective.weights.theta * theta_distance(theta, theta_star)
         total.sum().backward()
         model.finish_backward()
+        old = model.shape_rows() if cfg.shape_lr_scale != 1.0 else None
         opt.step()
         model.step_fixed(opt)
+        if old is not None:
+            model.scale_shape_step(old, cfg.shape_lr_scale)
     with torch.no_grad():
         pred = model(x)
         theta = predict_theta(pred, targets, crop)

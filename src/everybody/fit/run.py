@@ -29,16 +29,19 @@ class FitConfig:
     """Everything that defines a fit.
 
     The defaults are the ``"anny"`` preset: the paper's schedule (5P4Q, 20 iterations per
-    step, Adam for both steps) with learning rates, loss weights and blur tuned for the shipped
-    regressor and Anny on a validation split (seeds 201/202, never the test seeds); see the
-    README. ``FitConfig.paper()`` gives the supplement's exact settings (P-step lr 1e-6 on all
-    weights, Q-step lr 1e-3), which are tuned for SPIN's ResNet-50 and SMPL.
+    step, Adam for both steps) with learning rates (the P-step's shape rows at 4x), loss
+    weights and blur tuned for the shipped regressor and Anny on validation splits (seeds
+    201/202, 204/205, never the test seeds); see the README. ``FitConfig.paper()`` gives the
+    supplement's exact settings (P-step lr 1e-6 on all weights, Q-step lr 1e-3), which are
+    tuned for SPIN's ResNet-50 and SMPL.
     """
 
     method: Method = "omr"
     shape_loss: bool = True
     schedule: str = "5P4Q"
-    p_step: PStepConfig = field(default_factory=lambda: PStepConfig(iters=20, lr=1e-4, trainable="head"))
+    p_step: PStepConfig = field(
+        default_factory=lambda: PStepConfig(iters=20, lr=1e-4, trainable="head", shape_lr_scale=4.0)
+    )
     q_step: QStepConfig = field(default_factory=lambda: QStepConfig(iters=20, lr=1e-2))
     smplify: SMPLifyConfig = field(default_factory=SMPLifyConfig)
     weights: LossWeights = field(default_factory=LossWeights)
