@@ -220,10 +220,7 @@ class AnnyBody(BodyModel):
     def rest_vertices(self, shape: torch.Tensor) -> torch.Tensor:
         """(B, N, 3) rest-pose mesh for ``shape`` without skinning (cheap)."""
         pheno, local = self._split_shape(shape)
-        raw = self.raw
-        _, p, lc, fa = raw.get_tensor_inputs(None, pheno, local, None)
-        coeffs = raw._get_phenotype_blendshape_coefficients(p, lc, fa)
-        return raw.get_rest_vertices(coeffs)
+        return _raw_rest_vertices(self.raw, pheno, local)
 
     def full(self) -> AnnyBody:
         """The same model on the full-resolution ``anny`` topology (shares the Anny data)."""
@@ -319,6 +316,12 @@ def fitted_coco_regressor(topology: str, local_changes: tuple[str, ...] = (), n_
     return w
 
 
+def _raw_rest_vertices(raw: torch.nn.Module, pheno: torch.Tensor, local: torch.Tensor | None) -> torch.Tensor:
+    """(B, N, 3) rest-pose mesh of an ``anny.Anny`` module without skinning."""
+    _, p, lc, fa = raw.get_tensor_inputs(None, pheno, local, None)
+    return raw.get_rest_vertices(raw._get_phenotype_blendshape_coefficients(p, lc, fa))
+
+
 def fitted_surface_offsets(topology: str, local_changes: tuple[str, ...] = (), n_samples: int = 16) -> torch.Tensor:
     """(N,) metres along the vertex normals that put a decimated topology on the full surface.
 
@@ -337,8 +340,7 @@ def fitted_surface_offsets(topology: str, local_changes: tuple[str, ...] = (), n
     shape[:, : len(PHENOTYPES)] = torch.rand(n_samples, len(PHENOTYPES), generator=g)
     with torch.no_grad():
         rest_full = full.rest_vertices(shape)
-        _, p, lc, fa = coarse_raw.get_tensor_inputs(None, shape[:, : len(PHENOTYPES)], None, None)
-        rest_coarse = coarse_raw.get_rest_vertices(coarse_raw._get_phenotype_blendshape_coefficients(p, lc, fa))
+        rest_coarse = _raw_rest_vertices(coarse_raw, shape[:, : len(PHENOTYPES)], None)
         offsets = torch.stack([fit_normal_offsets(rest_coarse[i], faces, rest_full[i]) for i in range(n_samples)]).mean(0)
     tmp = path.with_suffix(".tmp.npy")
     np.save(tmp, offsets.float().numpy())

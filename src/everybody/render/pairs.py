@@ -70,8 +70,8 @@ def edge_neighbours(faces: torch.Tensor) -> torch.Tensor:
     """(F, 3) long: the face across edge k (vertices k -> k + 1) of every face, -1 if none.
 
     A neighbour is a face holding the reversed edge (k + 1 -> k), as in a consistently
-    oriented mesh; an edge with no reversed twin (boundary, flipped or non-manifold faces)
-    gets -1.
+    oriented mesh (one of them if there are several); an edge without a reversed twin (a
+    boundary, or faces wound inconsistently) gets -1.
     """
     f = faces.to(torch.long)
     if f.numel() == 0:
