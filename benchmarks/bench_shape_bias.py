@@ -7,8 +7,10 @@ on hard labels of the full mesh (the annotation's own renderer). An unbiased L_s
 its minimum where the hard one has it (about dw = 0); one whose minimum sits at dw < 0
 pulls fits towards thinner bodies.
 
-    everybody synth VAL --split standard --n 100 --seed 204
-    python benchmarks/bench_shape_bias.py VAL [--n 24]
+    python benchmarks/bench_shape_bias.py [VAL] [--n 24]
+
+Without VAL it makes (or reuses) the 100-item standard validation split of seed 204 in the
+cache, as ``everybody benchmark`` does for its splits (``make bench`` runs it that way).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ SHIFTS = (-0.2, -0.1, -0.05, 0.0, 0.05, 0.1)
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("data", help="synthetic dataset directory (with gt/)")
+    ap.add_argument("data", nargs="?", default=None, help="synthetic dataset directory (with gt/)")
     ap.add_argument("--n", type=int, default=24, help="items")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -43,6 +45,10 @@ def main() -> None:
     from everybody.data import Dataset, load_batch
     from everybody.fit.run import FitConfig, build_targets
 
+    if args.data is None:
+        from everybody.benchmark import dataset_dir
+
+        args.data = str(dataset_dir("standard", 100, 204))
     cfg = FitConfig()
     ds = Dataset(args.data)
     idx = list(range(min(args.n, len(ds))))
