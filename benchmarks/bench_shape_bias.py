@@ -5,7 +5,9 @@ For the ground-truth bodies of a synthetic split, the weight phenotype is moved 
 is evaluated in the fit's mask crop for several renderer settings, next to the same loss
 on hard labels of the full mesh (the annotation's own renderer). An unbiased L_shape has
 its minimum where the hard one has it (about dw = 0); one whose minimum sits at dw < 0
-pulls fits towards thinner bodies.
+pulls fits towards thinner bodies. At the true bodies it also prints the mean soft coverage
+inside the (eroded) hard silhouette of the same mesh, and the coarse mesh's hard silhouette
+area relative to the full mesh's, with and without the surface offsets.
 
     python benchmarks/bench_shape_bias.py [VAL] [--n 24]
 
@@ -41,9 +43,10 @@ def main() -> None:
     import everybody as eb
     from everybody import losses, render
     from everybody import regressor as reg
-    from everybody.body.anny import PHENOTYPES
+    from everybody.body.anny import ANNY_BODY_JOINTS, PHENOTYPES
     from everybody.data import Dataset, load_batch
     from everybody.fit.run import FitConfig, build_targets
+    from everybody.regressor.train import _parse_params
 
     if args.data is None:
         from everybody.benchmark import dataset_dir
@@ -53,14 +56,19 @@ def main() -> None:
     ds = Dataset(args.data)
     idx = list(range(min(args.n, len(ds))))
     targets = build_targets(load_batch(ds, idx), reg.load_default(), cfg.mask_crop, "cpu")
-    params = [json.loads(str(np.load(f"{args.data}/gt/{ds.stems[i]}.npz")["params"])) for i in idx]
-    pose = torch.tensor([p["pose"] for p in params], dtype=torch.float32)
-    shape = torch.tensor([[p["shape"][k] for k in PHENOTYPES] for p in params], dtype=torch.float32)
-    transl = torch.tensor([p["transl"] for p in params], dtype=torch.float32)
+    rows_gt = [_parse_params(ds.load_gt(i)["params"], PHENOTYPES, len(ANNY_BODY_JOINTS), str(ds.gt_path(i))) for i in idx]
+    pose, shape, transl = (torch.from_numpy(np.stack(x)) for x in zip(*rows_gt, strict=True))
     coarse = eb.body.load("anny", topology=cfg.loss_topology)
     full = coarse.full()
     size = tuple(targets.masks.shape[-2:])
     rows: dict[str, dict[str, float]] = {name: {} for name in [*SETTINGS, "hard-full-mesh"]}
+    interior: dict[str, float] = {}  # at the true bodies: mean soft silhouette inside the eroded hard one
+    area: dict[str, float] = {}  # at the true bodies: hard silhouette area of the coarse mesh / the full one
+
+    def hard_fg(verts: torch.Tensor, model) -> torch.Tensor:
+        pix, depth = render.project_perspective(verts, targets.K_crop)
+        return (render.hard_part_labels(pix, depth, model.faces, model.face_parts, size) > 0).float()
+
     with torch.no_grad():
         for dw in SHIFTS:
             s = shape.clone()
@@ -72,11 +80,18 @@ def main() -> None:
                 rc = render.SoftRenderConfig(sigma=sigma, gamma=cfg.render.gamma, merge_internal_edges=merge)
                 soft = render.soft_part_masks(pix, depth, coarse.faces, coarse.face_parts, size, config=rc)
                 rows[name][str(dw)] = float(losses.shape_loss(soft, targets.masks, targets.present).mean())
+                if dw == 0.0:
+                    inner = -torch.nn.functional.max_pool2d(-hard_fg(verts, coarse)[:, None], 3, 1, 1)[:, 0]
+                    interior[name] = float(soft.sum(1)[inner > 0].mean())
             fo = full(pose, s, transl)
             pix, depth = render.project_perspective(fo.vertices, targets.K_crop)
             lab = render.hard_part_labels(pix, depth, full.faces, full.face_parts, size).long()
             hard = torch.stack([(lab == p + 1) for p in range(6)], 1).float()
             rows["hard-full-mesh"][str(dw)] = float(losses.shape_loss(hard, targets.masks, targets.present).mean())
+            if dw == 0.0:
+                ref = hard.sum((1, 2, 3))
+                area["coarse"] = float((hard_fg(out.vertices, coarse).sum((1, 2)) / ref).mean())
+                area["coarse-offsets"] = float((hard_fg(coarse.render_vertices(out.vertices), coarse).sum((1, 2)) / ref).mean())
     result = {
         "benchmark": "shape_bias",
         "data": args.data,
@@ -84,6 +99,8 @@ def main() -> None:
         "shifted": "weight phenotype",
         "l_shape": {k: {d: round(v, 4) for d, v in r.items()} for k, r in rows.items()},
         "argmin_dw": {k: float(min(r, key=r.get)) for k, r in rows.items()},
+        "interior_coverage_at_truth": {k: round(v, 4) for k, v in interior.items()},
+        "silhouette_area_over_full_mesh_at_truth": {k: round(v, 4) for k, v in area.items()},
     }
     print(json.dumps(result, indent=1))
 

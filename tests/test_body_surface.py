@@ -71,7 +71,7 @@ def test_offsets_vanish_when_both_meshes_are_the_same():
 
 
 def test_anny_decimated_silhouettes_match_the_full_mesh(anny_coarse, anny_full):
-    """Without the offsets the decimated mesh renders about 1.6 % less area than the full one."""
+    """Without the offsets the decimated mesh renders about 1.5 % less area than the full one."""
     g = torch.Generator().manual_seed(4)
     b = 6
     pose = torch.randn(b, anny_coarse.num_joints, 3, generator=g) * 0.2

@@ -194,8 +194,7 @@ def test_shape_lr_scale_multiplies_the_shape_rows_step_only(anny_coarse):
         before = {n: t.detach().clone() for n, t in model.params.items()}
         p_step(model, targets, obj, PStepConfig(iters=1, lr=1e-3, trainable="head", shape_lr_scale=k), use_shape_loss=False)
         steps[k] = {n: t.detach() - before[n] for n, t in model.params.items()}
-    c = net.config
-    rows = slice(c.num_joints * 6, c.num_joints * 6 + c.num_shape)
+    rows = net.config.shape_slice
     for name in ("dec.weight", "dec.bias"):
         one, three = steps[1.0][name], steps[3.0][name]
         assert one[:, rows].abs().max() > 0

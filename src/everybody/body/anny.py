@@ -327,7 +327,7 @@ def fitted_surface_offsets(topology: str, local_changes: tuple[str, ...] = (), n
 
     ``everybody.body.surface.fit_normal_offsets`` in the rest pose of ``n_samples`` random
     phenotypes (local blendshapes at 0), averaged. Without it the decimated mesh's
-    silhouettes are about 1.6 % smaller than the full mesh's. Cached in ``cache_dir()``.
+    silhouettes are about 1.5 % smaller than the full mesh's. Cached in ``cache_dir()``.
     """
     path = cache_dir() / f"surface_offsets_{anny_version()}_{topology}.npy"
     if path.exists():

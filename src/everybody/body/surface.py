@@ -1,8 +1,8 @@
 """Vertex normals and the normal offsets that put a decimated mesh back on the full surface.
 
 A decimated mesh's faces are chords of the full surface: on a convex body they lie inside
-it, so its silhouettes are smaller (Anny's ``notoes_collapse10pc``: about 1.6 % of the
-silhouette area, see ``tests/test_body_surface.py``). Part masks rendered from it and
+it, so its silhouettes are smaller (Anny's ``notoes_collapse10pc``: about 1.5 % of the
+silhouette area, ``benchmarks/bench_shape_bias.py``). Part masks rendered from it and
 compared with masks of the full mesh then pull a fit towards bigger bodies. Moving each
 vertex along its normal by an offset fitted to the full surface (``fit_normal_offsets``)
 removes that bias; ``inflate`` applies the offsets to posed meshes.

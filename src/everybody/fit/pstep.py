@@ -31,8 +31,9 @@ class PStepConfig:
     ``trainable``: "all" fine-tunes every weight (EFT's practice); "head" fine-tunes the
     layers after the convolutional trunk (feature fc + iterative regression head) and
     computes the trunk once per batch, which is several times faster on a CPU.
-    ``shape_lr_scale``: the steps of the output layer's rows that decode the shape
-    (``dec``, head mode) are multiplied by this (1 = one lr for all weights, the paper).
+    ``shape_lr_scale``: the steps of the output layer's rows that decode the shape (``dec``,
+    ``config.shape_slice`` of our ``Regressor``) are multiplied by this (1 = one lr for all
+    weights, the paper).
     """
 
     iters: int = 20
@@ -131,13 +132,13 @@ class PerSampleRegressor:
         self._recorder = None
 
     def _shape_slice(self) -> slice:
-        c = getattr(self.net, "config", None)
-        if "dec.weight" not in self.params or not hasattr(c, "num_shape"):
+        sl = getattr(getattr(self.net, "config", None), "shape_slice", None)
+        if "dec.weight" not in self.params or not isinstance(sl, slice):
             raise ValueError(
                 f"shape_lr_scale: {type(self.net).__name__} has no 'dec' output layer with a known "
                 "shape slice; use shape_lr_scale=1"
             )
-        return slice(c.num_joints * 6, c.num_joints * 6 + c.num_shape)
+        return sl
 
     def shape_rows(self) -> list[torch.Tensor]:
         """Copies of the output layer's rows that decode the shape (weight, bias)."""

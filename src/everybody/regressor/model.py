@@ -102,6 +102,11 @@ class RegressorConfig:
         """Length of the flat parameter vector theta = [pose6d (J*6), shape, cam (3)]."""
         return self.num_joints * 6 + self.num_shape + 3
 
+    @property
+    def shape_slice(self) -> slice:
+        """Where the shape sits in the flat theta (and in the output layer's rows)."""
+        return slice(self.num_joints * 6, self.num_joints * 6 + self.num_shape)
+
     @classmethod
     def from_dict(cls, d: dict[str, Any], file: str = "checkpoint") -> RegressorConfig:
         known = {f.name for f in fields(cls)}
@@ -305,15 +310,15 @@ class Regressor(nn.Module):
 
     def split(self, theta: Tensor) -> dict[str, Tensor]:
         """Flat (B, P) theta -> dict pose6d, rotmat, pose, shape, cam."""
-        J, S = self.config.num_joints, self.config.num_shape
-        pose6d = theta[:, : J * 6].reshape(-1, J, 6)
+        J, sl = self.config.num_joints, self.config.shape_slice
+        pose6d = theta[:, : sl.start].reshape(-1, J, 6)
         rotmat = rot6d_to_rotmat(pose6d)
         return {
             "pose6d": pose6d,
             "rotmat": rotmat,
             "pose": rotmat_to_axis_angle(rotmat),
-            "shape": theta[:, J * 6 : J * 6 + S],
-            "cam": theta[:, J * 6 + S :],
+            "shape": theta[:, sl],
+            "cam": theta[:, sl.stop :],
         }
 
     def trunk(self, x: Tensor) -> Tensor:

@@ -27,7 +27,7 @@ Model (per face j and pixel centre q; pixel conventions as in ``everybody.render
   between two faces; outside a face all its edges count, as before. At a part boundary
   the pixel's own face then dominates the depth softmax (2:1 on the edge itself). On
   Anny's decimated mesh in a 128 px crop (sigma 0.2), plain per-face coverage leaves the
-  eroded interior at S = 0.89 on average, and L_shape of the true body is lower for
+  eroded interior at S = 0.88 on average, and L_shape of the true body is lower for
   thinner bodies (README, "Unbiased soft masks"; ``benchmarks/bench_shape_bias.py``).
 
 Known behaviour (as in SoftRas): the depth softmax lets an occluding part win wherever its
