@@ -19,7 +19,7 @@ $(VENV)/.installed-%: pyproject.toml | $(BIN)/python
 
 venv: $(VENV)/.installed-test
 
-demo: $(VENV)/.installed-viz
+demo: $(VENV)/.installed-photo
 	$(BIN)/everybody demo --out demo_out
 
 lint: $(VENV)/.installed-test

@@ -81,9 +81,56 @@ def train(
     typer.echo(f"checkpoint: {path}")
 
 
+def _photo_config(focal: float | None, parts: str, max_people: int, max_side: int):
+    from dataclasses import replace
+
+    from everybody.detect import DetectConfig
+    from everybody.photos import PhotoConfig
+
+    if parts not in ("silhouette", "keypoints"):
+        _fail(ValueError(f"--parts {parts!r}: expected 'silhouette' or 'keypoints'"))
+    if focal is not None and not focal > 0:
+        _fail(ValueError(f"--focal {focal}: expected a focal length in pixels > 0"))
+    if max_people < 1 or max_side < 64:
+        _fail(ValueError("--max-people must be >= 1 and --max-side >= 64"))
+    return PhotoConfig(detect=replace(DetectConfig(), max_people=max_people), focal_px=focal, parts=parts,
+                       max_side=max_side)  # fmt: skip
+
+
+@app.command()
+def detect(
+    images: list[Path] = typer.Argument(..., help="photos and/or folders of photos"),
+    out: Path = typer.Option(..., help="dataset directory to write (FORMAT.md)"),
+    focal: float = typer.Option(None, help="focal length in pixels of the original photos (default: EXIF, else max(W, H))"),
+    parts: str = typer.Option("silhouette", help="mask per person: silhouette | keypoints (six parts from it and the keypoints)"),
+    max_people: int = typer.Option(6, help="people per photo at most"),
+    max_side: int = typer.Option(2048, help="photos are downscaled to this longest side"),
+) -> None:
+    """Find every person in photos (offline BlazePose): COCO-17 keypoints, a mask and a box each."""
+    from everybody.detect import MissingExtra
+    from everybody.photos import detect_photos
+
+    cfg = _photo_config(focal, parts, max_people, max_side)
+    try:
+        stats = detect_photos(images, out, cfg)
+    except (ValueError, OSError, MissingExtra) as e:
+        _fail(e)
+    _report_detect(stats)
+
+
+def _report_detect(stats: dict) -> None:
+    typer.echo(
+        f"{stats['people']} people in {stats['photos'] - len(stats['failed'])} photos "
+        f"({stats['no_person']} without a person, {len(stats['failed'])} unreadable, {stats['skipped']} already done) "
+        f"-> {stats['dataset']}"
+    )
+    for f in stats["failed"][:20]:
+        typer.echo(f"  skipped {f['error']}", err=True)
+
+
 @app.command()
 def fit(
-    dataset: Path = typer.Argument(..., help="dataset directory"),
+    inputs: list[Path] = typer.Argument(..., help="a dataset directory, or photos and/or folders of photos"),
     out: Path = typer.Option(..., help="fit directory to write"),
     method: str = typer.Option("omr", help="regressor | smplify | smplify-mean | eft | omr"),
     schedule: str = typer.Option("5P4Q", help="OMR schedule, e.g. 1P1Q, 5P4Q"),
@@ -94,11 +141,19 @@ def fit(
     batch: int = typer.Option(32, help="images per batch"),
     checkpoint: Path = typer.Option(None, help="regressor checkpoint (default: the shipped one)"),
     device: str = typer.Option("cpu"),
-    viz: bool = typer.Option(False, "--viz", help="write overlay and side-view pictures"),
+    viz: bool = typer.Option(False, "--viz", help="write overlay and side-view pictures (datasets; photos always get them)"),
     limit: int = typer.Option(None, help="fit only the first N items"),
     preset: str = typer.Option("anny", help="anny (tuned defaults) | paper (the supplement's exact settings)"),
+    mesh_format: str = typer.Option("obj", help="photos: mesh files as obj | ply | glb (metres, Y up)"),
+    height: float = typer.Option(None, help="photos: the person's true height in metres (fixes the scale)"),
+    focal: float = typer.Option(None, help="photos: focal length in pixels (default: EXIF, else max(W, H))"),
+    parts: str = typer.Option("silhouette", help="photos: mask per person, silhouette | keypoints"),
+    max_people: int = typer.Option(6, help="photos: people per photo at most"),
 ) -> None:
-    """Fit a body mesh to every item of a dataset (keypoints + part masks)."""
+    """Fit a body mesh to every person: of a dataset (keypoints + masks), or of photos (detected first).
+
+    With photos, OUT gets dataset/ (the detections), fits/, meshes/, pictures/, measurements
+    (JSON, CSV) and report.html."""
     from dataclasses import replace
 
     from everybody import regressor as reg
@@ -106,6 +161,12 @@ def fit(
 
     if method not in METHODS:
         _fail(ValueError(f"--method {method!r}: expected one of {', '.join(METHODS)}"))
+    if mesh_format not in ("obj", "ply", "glb"):
+        _fail(ValueError(f"--mesh-format {mesh_format!r}: expected obj, ply or glb"))
+    if height is not None and not 0.3 <= height <= 2.8:
+        _fail(ValueError(f"--height {height}: expected a person's height in metres (0.3 to 2.8)"))
+    if batch < 1:
+        _fail(ValueError(f"--batch {batch}: expected >= 1"))
     try:
         cfg = FitConfig.preset(preset, method=method, schedule=schedule, shape_loss=shape_loss)
     except ValueError as e:
@@ -116,19 +177,38 @@ def fit(
         cfg = replace(cfg, p_step=replace(cfg.p_step, lr=p_lr))
     if q_lr is not None:
         cfg = replace(cfg, q_step=replace(cfg.q_step, lr=q_lr))
+    is_dataset = len(inputs) == 1 and (inputs[0] / "annotations.json").is_file()
+    photo_cfg = None if is_dataset else _photo_config(focal, parts, max_people, 2048)
     try:
+        from everybody.detect import MissingExtra
         from everybody.fit.omr import parse_schedule
 
         parse_schedule(schedule)
         net = reg.load(checkpoint, device=device) if checkpoint else reg.load_default(device=device)
-        summary = fit_dataset(dataset, out, cfg, regressor=net, batch_size=batch, device=device, viz=viz, limit=limit)
-    except (ValueError, OSError) as e:
+        if is_dataset:
+            summary = fit_dataset(inputs[0], out, cfg, regressor=net, batch_size=batch, device=device, viz=viz,
+                                  limit=limit)  # fmt: skip
+        else:
+            from everybody.pipeline import fit_photos
+
+            res = fit_photos(inputs, out, cfg, photo_cfg, regressor=net, batch_size=batch, device=device,
+                             mesh_format=mesh_format, height_m=height, limit=limit)  # fmt: skip
+            _report_detect(res["detect"])
+            summary = res["fit"]
+    except (ValueError, OSError, MissingExtra) as e:
         _fail(e)
     items = summary["items"]
     failed = [i for i in items if i["status"] != "ok"]
     typer.echo(f"{len(items) - len(failed)} fitted, {len(failed)} failed -> {out}")
     for it in failed[:10]:
         typer.echo(f"  failed {it['stem']}: {it.get('error', '')}")
+    if not is_dataset:
+        typer.echo(res["table"])
+        typer.echo(f"report: {res['report']}")
+    if items and not failed:
+        return
+    if items and len(failed) == len(items):
+        raise typer.Exit(1)
 
 
 @app.command()

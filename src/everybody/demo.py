@@ -6,6 +6,9 @@
    both tables (the analogue of the paper's Table 1).
 3. Writes pictures under the output directory: bodies.png, per-item fit overlays and side
    views (viz/), a PVE-T bar chart (pve_t.png) and the tables as JSON.
+4. Real photos (the ``photo`` extra): the sample photos of people that ship inside packages
+   (matplotlib's Grace Hopper portrait, scikit-image's astronaut), detected and fitted with
+   ``everybody fit PHOTOS`` into ``photos/`` (meshes, measurements, pictures, report.html).
 """
 
 from __future__ import annotations
@@ -68,6 +71,51 @@ def pve_t_plot(results: dict[str, dict], path: Path) -> bool:
     return True
 
 
+def sample_photos() -> list[Path]:
+    """Photos of real people shipped inside installed packages (none when those are missing)."""
+    found = []
+    try:
+        import matplotlib.cbook
+
+        found.append(Path(matplotlib.cbook.get_sample_data("grace_hopper.jpg", asfileobj=False)))
+    except (ImportError, OSError, ValueError):
+        pass
+    try:
+        import skimage
+
+        found.append(Path(skimage.__file__).parent / "data" / "astronaut.png")
+    except ImportError:
+        pass
+    return [p for p in found if p.is_file()]
+
+
+def photo_demo(out: Path) -> dict | None:
+    """Fit the sample photos into ``out`` with the default photo pipeline; None without the extra."""
+    photos = sample_photos()
+    try:
+        from everybody.detect import _mediapipe
+
+        _mediapipe()
+    except ImportError as e:
+        print(f"(photos skipped: {e})")
+        return None
+    if not photos:
+        print("(photos skipped: no sample photo found in the installed packages)")
+        return None
+    from everybody.pipeline import fit_photos
+
+    staged = out / "input"
+    staged.mkdir(parents=True, exist_ok=True)
+    for p in photos:  # one folder, so the stems are the photos' names
+        dst = staged / p.name
+        if not dst.exists():
+            dst.write_bytes(p.read_bytes())
+    res = fit_photos([staged], out, progress=True)
+    print(res["table"])
+    print(f"report: {res['report']}")
+    return res
+
+
 def run_demo(out: Path, n: int = 16) -> dict:
     """Run the demo into ``out``; prints the tables; returns the results."""
     from everybody.benchmark import dataset_dir, format_benchmark, run_benchmark, save_json
@@ -91,4 +139,6 @@ def run_demo(out: Path, n: int = 16) -> dict:
     if pve_t_plot(results, out / "pve_t.png"):
         print(f"\nPVE-T chart: {out / 'pve_t.png'}")
     print(f"pictures: {out / 'bodies.png'}, {out / 'fits-omr-obese' / 'viz'}/*.png; tables: {out / 'tables.json'}")
+    print("\n== real photos shipped in packages -> photos/ (everybody fit PHOTOS)")
+    photo_demo(out / "photos")
     return results

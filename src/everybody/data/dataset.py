@@ -141,6 +141,12 @@ def _check_K(K: np.ndarray, file: str, field: str) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 
+IMAGE_KEYS = frozenset({"id", "file_name", "width", "height", "camera"})
+ANNOTATION_KEYS = frozenset(
+    {"id", "image_id", "category_id", "keypoints", "num_keypoints", "bbox", "iscrowd", "area"}
+)
+
+
 @dataclass
 class _Table:
     file_names: list[str]
@@ -152,6 +158,7 @@ class _Table:
     bboxes: np.ndarray  # (N, 4) float32
     K: np.ndarray  # (N, 3, 3) float32, NaN where unknown
     has_K: np.ndarray  # (N,) bool
+    extras: list[dict[str, Any]]  # per row: {"image": {...}, "annotation": {...}} non-FORMAT.md keys
 
 
 def parse_annotations(obj: Any, file: str = ANNOTATIONS) -> _Table:
@@ -265,7 +272,14 @@ def parse_annotations(obj: Any, file: str = ANNOTATIONS) -> _Table:
             f"images[{i}]",
             f"image id {ids[i]} ({file_names[i]}) has no annotation (exactly one person per image)",
         )
-    return _Table(file_names, stems, ids, widths, heights, kps, bboxes, K, has_K)
+    extras = []
+    for i in range(n):
+        ann = obj["annotations"][int(annotated[i])]
+        extras.append({
+            "image": {k: v for k, v in images[i].items() if k not in IMAGE_KEYS},
+            "annotation": {k: v for k, v in ann.items() if k not in ANNOTATION_KEYS},
+        })
+    return _Table(file_names, stems, ids, widths, heights, kps, bboxes, K, has_K, extras)
 
 
 def _read_json(path: Path, label: str) -> Any:
@@ -341,6 +355,7 @@ class Dataset:
         self.bboxes = t.bboxes
         self.K = t.K
         self.has_K = t.has_K
+        self._extras = t.extras
         images = _files_under(self.root / IMAGES_DIR)
         masks = _files_under(self.root / MASKS_DIR)
         gts = _files_under(self.root / GT_DIR)
@@ -395,6 +410,12 @@ class Dataset:
             has_mask=bool(self.has_mask[i]),
             has_gt=bool(self.has_gt[i]),
         )
+
+    def extras(self, i: int) -> dict[str, dict[str, Any]]:
+        """Keys of item i beyond FORMAT.md's: ``{"image": {...}, "annotation": {...}}`` (e.g. the
+        ``source`` photo and ``keypoint_scores`` that ``everybody detect`` writes; see the README)."""
+        e = self._extras[self._row(i)]
+        return {"image": dict(e["image"]), "annotation": dict(e["annotation"])}
 
     # paths ------------------------------------------------------------------------------------
     def image_path(self, i: int) -> Path:
@@ -539,9 +560,14 @@ def load_batch(
     masks: MaskMode = "labels",
     images: bool = False,
     box_scale: float = 1.2,
+    ragged: bool = False,
 ) -> dict[str, Any]:
     """Stacked tensors for items ``indices`` (keys of ``TorchDataset`` with a leading batch axis;
-    ``stem`` is a list). Only file loading happens per item; everything else is array slicing."""
+    ``stem`` is a list). Only file loading happens per item; everything else is array slicing.
+
+    Images of different sizes cannot be stacked: then ``ragged=True`` returns ``mask`` (labels
+    mode only), ``silhouette`` and ``image`` as lists of per-item tensors, and ``ragged=False``
+    raises DataError."""
     from everybody.camera import crop_box_from_bbox
 
     idx = np.asarray(indices, np.int64)
@@ -568,20 +594,29 @@ def load_batch(
             else:
                 lab = np.zeros((int(ds.heights[i]), int(ds.widths[i])), np.uint8)
             labels.append(lab)
-        lab_t = torch.from_numpy(_stack(labels, ds, idx, "mask"))
         kind_t = torch.from_numpy(kinds)
         out["mask_kind"] = kind_t
-        out["silhouette"] = (lab_t > 0).float()
-        if masks == "labels":
+        if ragged and masks == "labels" and len({a.shape for a in labels}) > 1:
+            out["mask"] = [torch.from_numpy(a) for a in labels]
+            out["silhouette"] = [(m > 0).float() for m in out["mask"]]
+        elif masks == "labels":
+            lab_t = torch.from_numpy(_stack(labels, ds, idx, "mask"))
+            out["silhouette"] = (lab_t > 0).float()
             out["mask"] = lab_t
         else:
+            lab_t = torch.from_numpy(_stack(labels, ds, idx, "mask"))
+            out["silhouette"] = (lab_t > 0).float()
             # silhouette foreground (255) matches no class; items without a mask are all-zero
             classes = torch.arange(MAX_LABEL + 1, dtype=lab_t.dtype).view(1, -1, 1, 1)
             onehot = (lab_t[:, None] == classes) & (kind_t > 0).view(-1, 1, 1, 1)
             out["mask"] = onehot.float()
     if images:
-        pix = _stack([ds.load_image(int(i)) for i in idx], ds, idx, "image")
-        out["image"] = torch.from_numpy(pix).permute(0, 3, 1, 2).float().div_(255.0)
+        arrays = [ds.load_image(int(i)) for i in idx]
+        if ragged and len({a.shape for a in arrays}) > 1:
+            out["image"] = [torch.from_numpy(a).permute(2, 0, 1).float().div_(255.0) for a in arrays]
+        else:
+            pix = _stack(arrays, ds, idx, "image")
+            out["image"] = torch.from_numpy(pix).permute(0, 3, 1, 2).float().div_(255.0)
     return out
 
 
@@ -592,7 +627,7 @@ def _stack(arrays: list[np.ndarray], ds: Dataset, idx: np.ndarray, what: str) ->
             str(ds.root),
             what,
             f"items {[ds.stems[i] for i in idx[:4]]}... have different sizes {sorted(shapes)[:3]}; "
-            "use batch_size=1",
+            "load them with ragged=True (everybody fit does)",
         )
     if not arrays:
         return np.zeros((0, 0, 0), np.uint8)
@@ -843,7 +878,7 @@ class DatasetWriter:
             for i in range(len(ds)):
                 it = ds.item(i)
                 self._entries[it.stem] = self._entry(
-                    it.stem, it.file_name, it.keypoints, it.bbox, it.width, it.height, it.K
+                    it.stem, it.file_name, it.keypoints, it.bbox, it.width, it.height, it.K, ds.extras(i)
                 )
         self._dirty = False
         self.closed = False
@@ -862,11 +897,29 @@ class DatasetWriter:
         return set(self._entries)
 
     def _entry(
-        self, stem: str, file_name: str, keypoints: Any, bbox: Any, width: int, height: int, K: Any
+        self,
+        stem: str,
+        file_name: str,
+        keypoints: Any,
+        bbox: Any,
+        width: int,
+        height: int,
+        K: Any,
+        extras: Mapping[str, Mapping[str, Any]] | None = None,
     ) -> dict[str, Any]:
         lab = self._label
         f = f"add(stem={stem!r})"
         _check_stem(stem, lab, f"{f}.stem")
+        extra = {"image": dict((extras or {}).get("image") or {}),
+                 "annotation": dict((extras or {}).get("annotation") or {})}
+        for where, reserved in (("image", IMAGE_KEYS), ("annotation", ANNOTATION_KEYS)):
+            clash = sorted(set(extra[where]) & reserved)
+            if clash:
+                raise DataError(lab, f"{f}.extras.{where}", f"keys {clash} are FORMAT.md fields")
+            try:
+                json_dumps(extra[where])
+            except (TypeError, ValueError) as e:
+                raise DataError(lab, f"{f}.extras.{where}", f"not JSON-serialisable: {e}") from None
         for name, v in (("width", width), ("height", height)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
                 raise DataError(lab, f"{f}.{name}", f"expected a positive integer, got {v!r}")
@@ -907,6 +960,7 @@ class DatasetWriter:
             "num_keypoints": int((kp[:, 2] > 0).sum()),
             "bbox": [_round(b, KEYPOINT_DECIMALS) for b in bb],
             "K": None,
+            "extras": extra,
         }
         if K is not None:
             Km = _check_K(_float_array(K, (3, 3), lab, f"{f}.K").astype(np.float64), lab, f"{f}.K")
@@ -926,12 +980,15 @@ class DatasetWriter:
         gt: Mapping[str, Any] | None = None,
         file_name: str | None = None,
         replace: bool = False,
+        extras: Mapping[str, Mapping[str, Any]] | None = None,
     ) -> None:
         """Add one item. keypoints (17, 3) (x, y, v) pixels; bbox (x, y, w, h) or None (tight box
         of the labelled keypoints); K (3, 3) or None; image uint8 (H, W, 3) (saved as PNG) or
         encoded PNG/JPEG bytes; mask uint8 (H, W) labels 0..6 or 0/255 (bool = silhouette); gt:
         keyword arguments of ``write_gt``. ``file_name`` defaults to ``<stem>.png`` (``.jpg`` for
-        JPEG bytes). A stem already present raises DataError unless ``replace``."""
+        JPEG bytes). A stem already present raises DataError unless ``replace``. ``extras``:
+        ``{"image": {...}, "annotation": {...}}`` JSON keys beyond FORMAT.md's, written into the
+        item's images / annotations entries (``Dataset.extras`` reads them back)."""
         if self.closed:
             raise DataError(self._label, "add", "writer is closed")
         lab, f = self._label, f"add(stem={stem!r})"
@@ -942,7 +999,7 @@ class DatasetWriter:
         _check_stem(file_name, lab, f"{f}.file_name")
         if _stem_of(file_name) != stem:
             raise DataError(lab, f"{f}.file_name", f"{file_name!r} does not have stem {stem!r}")
-        entry = self._entry(stem, file_name, keypoints, bbox, width, height, K)
+        entry = self._entry(stem, file_name, keypoints, bbox, width, height, K, extras)
         H, W = entry["height"], entry["width"]
         # validate everything before writing anything
         img_arr = None
@@ -987,6 +1044,17 @@ class DatasetWriter:
         self._entries[stem] = entry
         self._dirty = True
 
+    def remove(self, stem: str) -> bool:
+        """Drop an item and delete its image, mask and gt files; False if it was not there."""
+        entry = self._entries.pop(stem, None)
+        if entry is None:
+            return False
+        for path in (self.root / IMAGES_DIR / entry["file_name"], self.root / MASKS_DIR / (stem + ".png"),
+                     self.root / GT_DIR / (stem + ".npz")):  # fmt: skip
+            path.unlink(missing_ok=True)
+        self._dirty = True
+        return True
+
     def _check_encoded(self, data: bytes, W: int, H: int, f: str) -> None:
         import io
 
@@ -1015,20 +1083,21 @@ class DatasetWriter:
             }
             if e["K"] is not None:
                 im["camera"] = {"K": e["K"]}
+            im.update(e["extras"]["image"])
             images.append(im)
             bb = e["bbox"]
-            anns.append(
-                {
-                    "id": k,
-                    "image_id": k,
-                    "category_id": 1,
-                    "keypoints": e["keypoints"],
-                    "num_keypoints": e["num_keypoints"],
-                    "bbox": bb,
-                    "iscrowd": 0,
-                    "area": _round(bb[2] * bb[3], KEYPOINT_DECIMALS),
-                }
-            )
+            ann = {
+                "id": k,
+                "image_id": k,
+                "category_id": 1,
+                "keypoints": e["keypoints"],
+                "num_keypoints": e["num_keypoints"],
+                "bbox": bb,
+                "iscrowd": 0,
+                "area": _round(bb[2] * bb[3], KEYPOINT_DECIMALS),
+            }
+            ann.update(e["extras"]["annotation"])
+            anns.append(ann)
         return {"images": images, "annotations": anns, "categories": [coco_category()]}
 
     def flush(self) -> None:

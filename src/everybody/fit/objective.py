@@ -25,7 +25,14 @@ class Targets:
     K: (B, 3, 3) image intrinsics; K_crop: (B, 3, 3) intrinsics of the mask crop.
     masks: (B, 6, S, S) part masks in the crop (or (B, 1, S, S) silhouettes), float in {0, 1}.
     present: (B, 6) parts annotated; has_mask: (B,) whether a mask exists at all.
+    silhouette, fg: in a batch that mixes part masks and silhouettes, (B,) bool marks the
+    silhouette items and (B, 1, S, S) holds every item's foreground; those items are scored
+    against ``fg`` (None otherwise).
     proxy: (B, C, R, R) regressor input; boxes: (B, 3) crop boxes (cx, cy, size) in pixels.
+    pixel_scale: (B,) fitting pixels per image pixel (None = 1). Large images are fitted in
+    pixels scaled so that the crop box is at most ``FIT_BOX_PX``, so the keypoint term
+    (Geman-McClure in pixels) weighs the same against the priors and L_shape at any resolution;
+    ``keypoints``, ``K`` and ``boxes`` are in those pixels, ``image_K()`` is the image's own K.
     """
 
     keypoints: torch.Tensor
@@ -36,6 +43,17 @@ class Targets:
     masks: torch.Tensor | None = None
     present: torch.Tensor | None = None
     has_mask: torch.Tensor | None = None
+    silhouette: torch.Tensor | None = None
+    fg: torch.Tensor | None = None
+    pixel_scale: torch.Tensor | None = None
+
+    def image_K(self) -> torch.Tensor:
+        """(B, 3, 3) intrinsics in the image's own pixels (``K`` undone by ``pixel_scale``)."""
+        if self.pixel_scale is None:
+            return self.K
+        inv = torch.ones_like(self.K[:, :, 0])
+        inv[:, :2] = 1.0 / self.pixel_scale[:, None]
+        return self.K * inv[:, :, None]
 
     @property
     def batch_size(self) -> int:
@@ -109,6 +127,9 @@ class Objective:
             )  # fmt: skip
             present = targets.present if targets.masks.shape[1] == 6 else None
             l_shape = losses.shape_loss(soft, targets.masks, present)
+            if targets.silhouette is not None and targets.fg is not None and bool(targets.silhouette.any()):
+                l_sil = losses.shape_loss(soft, targets.fg, None)
+                l_shape = torch.where(targets.silhouette, l_sil, l_shape)
             terms["shape"] = torch.where(targets.has_mask, l_shape, torch.zeros_like(l_shape))
         return terms
 

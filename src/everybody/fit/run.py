@@ -64,37 +64,70 @@ class FitConfig:
         raise ValueError(f"preset {name!r}: expected 'anny' or 'paper'")
 
 
-def build_targets(batch: dict, regressor: torch.nn.Module, mask_crop: int, device: str) -> Targets:
-    """Targets from a ``everybody.data.load_batch`` dict (labels masks)."""
+FIT_BOX_PX = 320.0  # crop boxes larger than this are fitted in pixels scaled down to it (Targets)
+
+
+def _crop_each(labels, boxes: torch.Tensor, size: int, fill: int) -> torch.Tensor:
+    """Label maps -> (B, size, size) uint8 crops; ``labels`` is a (B, H, W) tensor or a list of
+    (H_i, W_i) tensors (images of different sizes), cropped one by one."""
     from everybody import regressor as reg
+
+    if isinstance(labels, torch.Tensor):
+        return reg.crop_labels(labels, boxes, size, fill=fill)
+    return torch.cat([reg.crop_labels(lab[None], boxes[b : b + 1], size, fill=fill) for b, lab in enumerate(labels)])
+
+
+def build_targets(batch: dict, regressor: torch.nn.Module, mask_crop: int, device: str) -> Targets:
+    """Targets from a ``everybody.data.load_batch`` dict (labels masks; ragged lists allowed).
+
+    A batch may mix images of any size, and part masks with silhouettes. Keypoints, K and boxes
+    are rescaled per item to fitting pixels (``Targets.pixel_scale``; 1 unless the crop box
+    exceeds ``FIT_BOX_PX``).
+    """
+    from everybody import regressor as reg
+    from everybody.regressor.proxy import UNKNOWN
 
     kp = batch["keypoints"].float()
     w = (kp[..., 2] > 0).float()
-    kp_w = torch.cat([kp[..., :2], w[..., None]], -1)
-    boxes = reg.crop_boxes(batch["bbox"].float(), margin=regressor.config.box_margin)
+    boxes_img = reg.crop_boxes(batch["bbox"].float(), margin=regressor.config.box_margin)
     K = batch["K"].float()
     if not bool(batch["has_K"].all()):
         default = reg.default_intrinsics(batch["size"][:, 0], batch["size"][:, 1])
         K = torch.where(batch["has_K"][:, None, None], K, default)
+    scale = (FIT_BOX_PX / boxes_img[:, 2]).clamp(max=1.0)  # (B,) fitting px per image px
+    kp_fit = torch.cat([kp[..., :2] * scale[:, None, None], w[..., None]], -1)
+    boxes = boxes_img * torch.stack([scale, scale, scale], -1)
+    K_fit = K.clone()
+    K_fit[:, :2] = K[:, :2] * scale[:, None, None]
     labels = batch.get("mask")
     kind = batch.get("mask_kind")
-    proxy = reg.encode_proxy(kp, labels, boxes, crop_size=regressor.config.crop_size, sigma=regressor.config.heatmap_sigma)
-    masks = present = has_mask = None
+    crop_size = regressor.config.crop_size
+    if labels is None:
+        proxy = reg.encode_proxy(kp, None, boxes_img, crop_size=crop_size, sigma=regressor.config.heatmap_sigma)
+    else:
+        proxy_labels = _crop_each(labels, boxes_img, crop_size, UNKNOWN)
+        proxy = reg.encode_proxy(kp, proxy_labels, boxes_img, crop_size=crop_size,
+                                 sigma=regressor.config.heatmap_sigma, labels_cropped=True)  # fmt: skip
+    masks = present = has_mask = sil_items = fg_all = None
     K_crop = None
     if labels is not None:
         from everybody.camera import crop_intrinsics
 
-        crop = reg.crop_labels(labels, boxes, mask_crop, fill=0).long()
+        crop = _crop_each(labels, boxes_img, mask_crop, 0).long()
         has_mask = kind > 0
         sil = kind == 2
         parts = torch.stack([(crop == p + 1) for p in range(6)], 1).float()
         fg = (crop > 0).float()[:, None]
-        if bool(sil.any()) and not bool(sil.all()):
-            raise ValueError("a batch mixes part masks and silhouettes: use --batch 1 or one kind per dataset")
-        masks = fg if bool(sil.all()) and bool(has_mask.any()) else parts
+        if bool(sil.all()) and bool(has_mask.any()):
+            masks = fg
+        else:
+            masks = parts
+            if bool(sil.any()):
+                sil_items, fg_all = sil, fg
         present = parts.flatten(2).amax(-1) > 0
-        K_crop = crop_intrinsics(K, boxes, mask_crop)
-    t = Targets(keypoints=kp_w, K=K, boxes=boxes, proxy=proxy, K_crop=K_crop, masks=masks, present=present, has_mask=has_mask)
+        K_crop = crop_intrinsics(K_fit, boxes, mask_crop)
+    t = Targets(keypoints=kp_fit, K=K_fit, boxes=boxes, proxy=proxy, K_crop=K_crop, masks=masks, present=present,
+                has_mask=has_mask, silhouette=sil_items, fg=fg_all, pixel_scale=scale)  # fmt: skip
     return t.to(device)
 
 
@@ -136,7 +169,7 @@ def fit_dataset(
     """Fit every item of ``data_dir`` and write ``out_dir/fits``; returns the summary dict."""
     import everybody as eb
     from everybody import regressor as reg
-    from everybody.data import Dataset, FitWriter, load_batch
+    from everybody.data import Dataset, FitWriter
 
     cfg = cfg or FitConfig()
     ds = Dataset(data_dir)
@@ -154,7 +187,7 @@ def fit_dataset(
     for start in range(0, len(todo), batch_size):
         chunk = todo[start : start + batch_size]
         t0 = time.perf_counter()
-        good, batch = _load_chunk(ds, chunk, load_batch, writer)
+        good, batch = _load_chunk(ds, chunk, writer)
         if not good:
             bar.update(len(chunk))
             continue
@@ -169,6 +202,7 @@ def fit_dataset(
         with torch.no_grad():
             out = full(theta.pose, theta.shape, theta.transl)
             anthro = full.anthropometry(theta.shape)
+            image_K = targets.image_K()
         seconds = (time.perf_counter() - t0) / len(good)
         for b, i in enumerate(good):
             stem = ds.stems[i]
@@ -183,7 +217,7 @@ def fit_dataset(
                 rest_vertices=out.rest_vertices[b],
                 body_model=full.id,
                 params=full.params_to_json(theta.pose[b], theta.shape[b], theta.transl[b]),
-                K=targets.K[b],
+                K=image_K[b],
                 anthropometry={k: float(v[b]) for k, v in anthro.items()},
                 seconds=seconds,
                 losses={k: float(v[b]) for k, v in terms.items()},
@@ -198,10 +232,13 @@ def fit_dataset(
     return writer.to_json()
 
 
-def _load_chunk(ds, chunk: list[int], load_batch, writer) -> tuple[list[int], dict | None]:
-    """Load a batch; items that fail to load are recorded as failures and dropped from it."""
+def _load_chunk(ds, chunk: list[int], writer) -> tuple[list[int], dict | None]:
+    """Load a batch (ragged: images may differ in size); items that fail to load are recorded as
+    failures and dropped from it."""
+    from everybody.data import load_batch
+
     try:
-        return chunk, load_batch(ds, chunk, masks="labels")
+        return chunk, load_batch(ds, chunk, masks="labels", ragged=True)
     except Exception:  # noqa: BLE001 - find the bad items one by one, record them, go on
         good = []
         for i in chunk:
@@ -212,4 +249,4 @@ def _load_chunk(ds, chunk: list[int], load_batch, writer) -> tuple[list[int], di
                 writer.fail(ds.stems[i], f"{type(e).__name__}: {e}", 0.0)
         if not good:
             return [], None
-        return good, load_batch(ds, good, masks="labels")
+        return good, load_batch(ds, good, masks="labels", ragged=True)

@@ -1,0 +1,247 @@
+"""Photos in, a FORMAT.md dataset out: ``everybody detect IMAGES... --out DATASET``.
+
+Each photo is read robustly (``everybody.data.photo.read_photo``: EXIF rotation applied, any
+colour mode, large photos downscaled to ``max_side`` while decoding), every person in it is
+found (``everybody.detect``), and each person becomes one dataset item (FORMAT.md has one
+person per image), stem ``<photo stem>_p<k>`` with k = 1, 2, ... by decreasing box size:
+
+* ``images/<stem>.jpg``: the photo as read (people of one photo share the pixels, as hard links
+  where the file system allows);
+* ``masks/<stem>.png``: the person's silhouette (255), or six parts derived from it and the
+  keypoints with ``parts="keypoints"``;
+* annotations.json: COCO-17 keypoints with v from BlazePose's visibilities, the bbox, and the
+  camera: ``--focal`` (pixels of the original photo) if given, else the EXIF focal length,
+  else f = max(W, H) pixels (about 53 degrees across the longer side, as
+  ``regressor.default_intrinsics``), principal point at the centre.
+  Extensions (README): ``images[].source`` (the photo's path), ``images[].camera_source``
+  ("--focal" | "exif" | "default"), ``images[].photo_scale`` (dataset pixels per original
+  pixel), ``annotations[].keypoint_scores`` (17 visibilities) and ``annotations[].score``.
+* ``photos.json``: one record per photo (source, status "ok" | "no_person" | "failed", error,
+  the stems of its people). A photo is identified by its path, size and modification time, so
+  a rerun skips photos already done and redoes changed ones; records and annotations.json are
+  rewritten atomically every ``flush_every`` photos, so a killed run loses at most those.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from everybody.detect import DetectConfig, Person, PersonDetector
+from everybody.io_utils import atomic_write_json
+
+__all__ = ["PhotoConfig", "detect_photos", "PHOTOS_LOG", "person_stem"]
+
+PHOTOS_LOG = "photos.json"
+PartsMode = Literal["silhouette", "keypoints"]
+
+
+@dataclass(frozen=True)
+class PhotoConfig:
+    """Settings of ``detect_photos``."""
+
+    detect: DetectConfig = field(default_factory=DetectConfig)
+    max_side: int = 2048  # longest side of the stored (and detected) image, pixels
+    focal_px: float | None = None  # focal length in pixels of the original photo (overrides EXIF)
+    parts: PartsMode = "silhouette"  # mask written per person
+    jpeg_quality: int = 95
+    flush_every: int = 16
+
+
+def person_stem(photo_stem: str, k: int) -> str:
+    """Stem of the k-th person (1-based) of a photo."""
+    return f"{photo_stem}_p{k}"
+
+
+def _photo_key(path: Path) -> str:
+    st = path.stat()
+    return f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+
+
+def _jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality, subsampling=0)
+    return buf.getvalue()
+
+
+def _camera(photo: Any, cfg: PhotoConfig) -> tuple[np.ndarray, str]:
+    H, W = photo.rgb.shape[:2]
+    if cfg.focal_px is not None:
+        f, src = float(cfg.focal_px) * photo.scale, "--focal"
+    elif photo.focal_px is not None:
+        f, src = float(photo.focal_px), "exif"
+    else:
+        f, src = float(max(W, H)), "default"
+    K = np.array([[f, 0.0, W / 2.0], [0.0, f, H / 2.0], [0.0, 0.0, 1.0]])
+    return K, src
+
+
+def _mask_of(person: Person, mode: PartsMode) -> np.ndarray:
+    if mode == "silhouette":
+        return person.mask
+    from everybody.data.parts_from_keypoints import parts_from_keypoints
+
+    return parts_from_keypoints(person.mask, person.keypoints)
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    if tmp.exists():
+        tmp.unlink()
+    try:
+        os.link(src, tmp)
+    except OSError:
+        tmp.write_bytes(src.read_bytes())
+    os.replace(tmp, dst)
+
+
+class _Log:
+    """photos.json: one record per photo key, rewritten atomically."""
+
+    def __init__(self, root: Path) -> None:
+        self.path = root / PHOTOS_LOG
+        self.records: dict[str, dict[str, Any]] = {}
+        if self.path.is_file():
+            import json
+
+            try:
+                obj = json.loads(self.path.read_text(encoding="utf-8"))
+                self.records = {r["key"]: r for r in obj.get("photos", []) if isinstance(r, dict) and "key" in r}
+            except (ValueError, KeyError, TypeError):
+                self.records = {}  # unreadable log: redo everything (the dataset items are replaced)
+
+    def by_source(self) -> dict[str, dict[str, Any]]:
+        return {r["source"]: r for r in self.records.values()}
+
+    def flush(self) -> None:
+        atomic_write_json(self.path, {"photos": list(self.records.values())})
+
+
+def detect_photos(
+    inputs: Sequence[str | os.PathLike[str]],
+    out_dir: str | os.PathLike[str],
+    config: PhotoConfig | None = None,
+    *,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Detect the people of every photo under ``inputs`` (files and/or folders) and write the
+    dataset ``out_dir`` (module docstring). Returns ``{"photos", "people", "no_person",
+    "failed": [{"source", "error"}], "skipped", "dataset"}``. Bad photos are recorded and skipped."""
+    from tqdm import tqdm
+
+    from everybody.data import DatasetWriter
+    from everybody.data.photo import PhotoError, list_photos, photo_stem, read_photo
+
+    cfg = config or PhotoConfig()
+    out = Path(out_dir)
+    paths = list_photos([Path(p) for p in inputs])
+    roots = [Path(p) for p in inputs]
+    writer = DatasetWriter(out)
+    log = _Log(out)
+    done_keys = set(log.records)
+    old_by_source = log.by_source()
+    stats = {"photos": len(paths), "people": 0, "no_person": 0, "failed": [], "skipped": 0, "dataset": str(out)}
+    detector: PersonDetector | None = None
+    bar = tqdm(total=len(paths), desc="detect", unit="photo", disable=not progress)
+    pending = 0
+    try:
+        for path in paths:
+            source = str(path)
+            try:
+                key = _photo_key(path)
+            except OSError as e:
+                stats["failed"].append({"source": source, "error": f"{path}: cannot stat: {e.strerror}"})
+                bar.update(1)
+                continue
+            if key in done_keys:
+                rec = log.records[key]
+                stats["skipped"] += 1
+                stats["people"] += len(rec.get("people", []))
+                stats["no_person"] += rec.get("status") == "no_person"
+                if rec.get("status") == "failed":
+                    stats["failed"].append({"source": source, "error": rec.get("error", "")})
+                bar.update(1)
+                continue
+            old = old_by_source.get(source)
+            if old is not None:  # the photo changed since it was detected: drop its old people
+                log.records.pop(old["key"], None)
+                for s in old.get("people", []):
+                    writer.remove(s)
+            root = next((r for r in roots if r.is_dir() and path.is_relative_to(r)), path.parent)
+            stem = photo_stem(path, root)
+            rec: dict[str, Any] = {"key": key, "source": source, "stem": stem, "people": []}
+            t0 = time.perf_counter()
+            try:
+                photo = read_photo(path, max_side=cfg.max_side)
+                if detector is None:
+                    detector = PersonDetector(cfg.detect)
+                people = detector.detect(photo.rgb)
+                rec.update(size=list(photo.original_size), scale=photo.scale)
+                if not people:
+                    rec["status"] = "no_person"
+                    stats["no_person"] += 1
+                else:
+                    _write_people(writer, photo, people, stem, cfg, rec)
+                    rec["status"] = "ok"
+                    stats["people"] += len(people)
+            except PhotoError as e:
+                rec.update(status="failed", error=str(e))
+                stats["failed"].append({"source": source, "error": str(e)})
+            except (ValueError, OSError, RuntimeError, MemoryError) as e:
+                msg = f"{path}: {type(e).__name__}: {' '.join(str(e).split())}"
+                rec.update(status="failed", error=msg)
+                stats["failed"].append({"source": source, "error": msg})
+            rec["seconds"] = round(time.perf_counter() - t0, 3)
+            log.records[key] = rec
+            pending += 1
+            if pending >= cfg.flush_every:
+                writer.flush()
+                log.flush()
+                pending = 0
+            bar.update(1)
+            bar.set_postfix(people=stats["people"])
+    finally:
+        bar.close()
+        writer.close()
+        log.flush()
+        if detector is not None:
+            detector.close()
+    return stats
+
+
+def _write_people(writer: Any, photo: Any, people: list[Person], stem: str, cfg: PhotoConfig, rec: dict) -> None:
+    from everybody.data.dataset import IMAGES_DIR
+
+    H, W = photo.rgb.shape[:2]
+    K, cam_src = _camera(photo, cfg)
+    data = _jpeg(photo.rgb, cfg.jpeg_quality)
+    first: Path | None = None
+    for k, person in enumerate(people, start=1):
+        s = person_stem(stem, k)
+        extras = {
+            "image": {"source": str(photo.path), "camera_source": cam_src, "photo_scale": round(float(photo.scale), 6)},
+            "annotation": {
+                "keypoint_scores": [round(float(v), 4) for v in person.scores],
+                "score": round(float(person.score), 4),
+            },
+        }
+        mask = _mask_of(person, cfg.parts)
+        if first is None:
+            writer.add(s, person.keypoints, person.bbox, W, H, K=K, image=data, mask=mask, file_name=s + ".jpg",
+                       replace=True, extras=extras)  # fmt: skip
+            first = writer.root / IMAGES_DIR / (s + ".jpg")
+        else:
+            _link_or_copy(first, writer.root / IMAGES_DIR / (s + ".jpg"))
+            writer.add(s, person.keypoints, person.bbox, W, H, K=K, image=None, mask=mask, file_name=s + ".jpg",
+                       replace=True, extras=extras)  # fmt: skip
+        rec["people"].append(s)

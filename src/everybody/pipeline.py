@@ -1,0 +1,65 @@
+"""Photos to meshes in one call: detect, fit, then per-person outputs and a report.
+
+``fit_photos(inputs, OUT)`` writes::
+
+    OUT/dataset/        the detections, a FORMAT.md dataset (``everybody.photos``)
+    OUT/fits/           the fits (FORMAT.md fit directory)
+    OUT/meshes/         one mesh per person (metres, Y up; ``everybody.viz.person``)
+    OUT/pictures/       overlay on the photo, front and side views, part masks
+    OUT/measurements.json, OUT/measurements.csv, OUT/report.html
+
+Every stage resumes: photos already detected and people already fitted are skipped.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from everybody.fit.run import FitConfig, fit_dataset
+from everybody.photos import PhotoConfig, detect_photos
+
+__all__ = ["fit_photos", "DATASET_SUBDIR"]
+
+DATASET_SUBDIR = "dataset"
+
+
+def fit_photos(
+    inputs: Sequence[str | os.PathLike[str]],
+    out_dir: str | os.PathLike[str],
+    fit_config: FitConfig | None = None,
+    photo_config: PhotoConfig | None = None,
+    *,
+    regressor: torch.nn.Module | None = None,
+    batch_size: int = 32,
+    device: str = "cpu",
+    mesh_format: str = "obj",
+    height_m: float | None = None,
+    limit: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Detect every person in ``inputs`` (photos and/or folders), fit each, write the outputs.
+
+    Returns ``{"detect": detect_photos' stats, "fit": the fit summary, "people": per-person
+    output rows, "table": the measurements as text, "report": path of report.html}``.
+    """
+    from everybody.data import Dataset
+    from everybody.viz.person import format_measurements_table, write_person_outputs
+    from everybody.viz.report import write_report
+
+    out = Path(out_dir)
+    data_dir = out / DATASET_SUBDIR
+    stats = detect_photos(inputs, data_dir, photo_config, progress=progress)
+    if len(Dataset(data_dir)) == 0:
+        summary: dict[str, Any] = {"method": (fit_config or FitConfig()).method, "items": []}
+    else:
+        summary = fit_dataset(data_dir, out, fit_config, regressor=regressor, batch_size=batch_size, device=device,
+                              progress=progress, limit=limit)  # fmt: skip
+    rows = write_person_outputs(data_dir, out, out, mesh_format=mesh_format, height_m=height_m, progress=progress)
+    report = write_report(rows, out)
+    return {"detect": stats, "fit": summary, "people": rows, "table": format_measurements_table(rows),
+            "report": str(report)}  # fmt: skip
