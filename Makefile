@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 export ANNY_CACHE_DIR ?= $(HOME)/.cache/anny
 export EVERYBODY_CACHE ?= $(HOME)/.cache/everybody
 
-.PHONY: demo test lint venv install clean bench
+.PHONY: demo test lint venv install clean bench browser
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -25,7 +25,13 @@ demo: $(VENV)/.installed-photo
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests benchmarks
 
-test: $(VENV)/.installed-test
+# The report test screenshots report.html in a real headless browser (Debian's chromium).
+browser:
+	@command -v chromium >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
+	  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } ; } || \
+	  echo "chromium not installed (needs root + apt-get); set EVERYBODY_SKIP_BROWSER=1 to skip the browser test"
+
+test: $(VENV)/.installed-test browser
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest tests
 

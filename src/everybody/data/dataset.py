@@ -597,7 +597,7 @@ def load_batch(
         kind_t = torch.from_numpy(kinds)
         out["mask_kind"] = kind_t
         if ragged and masks == "labels" and len({a.shape for a in labels}) > 1:
-            out["mask"] = [torch.from_numpy(a) for a in labels]
+            out["mask"] = [torch.from_numpy(np.ascontiguousarray(a).copy()) for a in labels]
             out["silhouette"] = [(m > 0).float() for m in out["mask"]]
         elif masks == "labels":
             lab_t = torch.from_numpy(_stack(labels, ds, idx, "mask"))

@@ -25,6 +25,8 @@ class Targets:
     K: (B, 3, 3) image intrinsics; K_crop: (B, 3, 3) intrinsics of the mask crop.
     masks: (B, 6, S, S) part masks in the crop (or (B, 1, S, S) silhouettes), float in {0, 1}.
     present: (B, 6) parts annotated; has_mask: (B,) whether a mask exists at all.
+    valid: (B, 1, S, S) 1 where the mask crop's pixel lies inside the image, 0 outside: a
+    person cut by the frame has unknown pixels there, which L_shape leaves out (None = all valid).
     silhouette, fg: in a batch that mixes part masks and silhouettes, (B,) bool marks the
     silhouette items and (B, 1, S, S) holds every item's foreground; those items are scored
     against ``fg`` (None otherwise).
@@ -46,6 +48,7 @@ class Targets:
     silhouette: torch.Tensor | None = None
     fg: torch.Tensor | None = None
     pixel_scale: torch.Tensor | None = None
+    valid: torch.Tensor | None = None
 
     def image_K(self) -> torch.Tensor:
         """(B, 3, 3) intrinsics in the image's own pixels (``K`` undone by ``pixel_scale``)."""
@@ -125,6 +128,8 @@ class Objective:
                 vpix, vdepth, self.body.faces, self.body.face_parts, tuple(size),
                 sigma=self.render.sigma, gamma=self.render.gamma,
             )  # fmt: skip
+            if targets.valid is not None:
+                soft = soft * targets.valid
             present = targets.present if targets.masks.shape[1] == 6 else None
             l_shape = losses.shape_loss(soft, targets.masks, present)
             if targets.silhouette is not None and targets.fg is not None and bool(targets.silhouette.any()):

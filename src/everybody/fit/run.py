@@ -77,6 +77,17 @@ def _crop_each(labels, boxes: torch.Tensor, size: int, fill: int) -> torch.Tenso
     return torch.cat([reg.crop_labels(lab[None], boxes[b : b + 1], size, fill=fill) for b, lab in enumerate(labels)])
 
 
+def _inside_image(boxes: torch.Tensor, size: torch.Tensor, crop: int) -> torch.Tensor | None:
+    """(B, 1, crop, crop) 1.0 where a crop pixel's centre is inside its image, or None if all are."""
+    from everybody.regressor.proxy import _pixel_centres
+
+    xs, ys = _pixel_centres(boxes.float(), crop)  # (B, S) image coordinates
+    W, H = size[:, 0:1].float(), size[:, 1:2].float()
+    okx, oky = (xs >= 0) & (xs < W), (ys >= 0) & (ys < H)
+    inside = oky[:, :, None] & okx[:, None, :]
+    return None if bool(inside.all()) else inside[:, None].float()
+
+
 def build_targets(batch: dict, regressor: torch.nn.Module, mask_crop: int, device: str) -> Targets:
     """Targets from a ``everybody.data.load_batch`` dict (labels masks; ragged lists allowed).
 
@@ -108,7 +119,7 @@ def build_targets(batch: dict, regressor: torch.nn.Module, mask_crop: int, devic
         proxy_labels = _crop_each(labels, boxes_img, crop_size, UNKNOWN)
         proxy = reg.encode_proxy(kp, proxy_labels, boxes_img, crop_size=crop_size,
                                  sigma=regressor.config.heatmap_sigma, labels_cropped=True)  # fmt: skip
-    masks = present = has_mask = sil_items = fg_all = None
+    masks = present = has_mask = sil_items = fg_all = valid = None
     K_crop = None
     if labels is not None:
         from everybody.camera import crop_intrinsics
@@ -126,8 +137,9 @@ def build_targets(batch: dict, regressor: torch.nn.Module, mask_crop: int, devic
                 sil_items, fg_all = sil, fg
         present = parts.flatten(2).amax(-1) > 0
         K_crop = crop_intrinsics(K_fit, boxes, mask_crop)
+        valid = _inside_image(boxes_img, batch["size"], mask_crop)
     t = Targets(keypoints=kp_fit, K=K_fit, boxes=boxes, proxy=proxy, K_crop=K_crop, masks=masks, present=present,
-                has_mask=has_mask, silhouette=sil_items, fg=fg_all, pixel_scale=scale)  # fmt: skip
+                has_mask=has_mask, silhouette=sil_items, fg=fg_all, pixel_scale=scale, valid=valid)  # fmt: skip
     return t.to(device)
 
 

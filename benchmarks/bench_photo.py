@@ -1,0 +1,157 @@
+"""Accuracy of the photo path on synthetic renders with exact ground truth; prints JSON.
+
+For each split: ``everybody detect`` runs on the RGB renders (the annotations are not used),
+then the detections are scored against the ground truth, and OMR + L_shape (the default fit)
+is run twice, from the detected annotations and from the ground-truth annotations, and both
+fits are evaluated against the ground truth.
+
+* recall: gt people with a detection whose box overlaps theirs (IoU >= 0.5);
+* PCK@0.1: detected keypoints within 0.1 x the gt box's longer side of the gt keypoint, over
+  the gt's labelled keypoints (a keypoint the detector left unlabelled counts as a miss);
+* keypoint error: median pixel distance over keypoints labelled in both;
+* silhouette IoU of the detected mask against the gt part mask's foreground;
+* PVE-T-SC, PA-MPJPE, PVE-T (mm) of the two fits (both with the gt camera, so only the
+  annotations differ), and the ratio detected / gt of PVE-T-SC (target <= 1.25).
+
+    python benchmarks/bench_photo.py --split standard --seed 204 --n 100   # validation seeds
+    python benchmarks/bench_photo.py --parts keypoints ...                 # derived six parts
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _iou_box(a: np.ndarray, b: np.ndarray) -> float:
+    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
+    x1, y1 = min(a[0] + a[2], b[0] + b[2]), min(a[1] + a[3], b[1] + b[3])
+    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def detection_dataset(gt_dir: Path, det_dir: Path, out: Path, parts: str) -> dict:
+    """A dataset with the gt's stems and cameras, the detected keypoints/boxes/masks, and gt/ (for
+    eval); returns the detection scores. Items with no matching detection are left out (they count
+    as failures in eval)."""
+    from everybody.data import Dataset, DatasetWriter
+    from everybody.data.parts_from_keypoints import parts_from_keypoints
+
+    gt = Dataset(gt_dir)
+    det = Dataset(det_dir)
+    by_source: dict[str, list[int]] = {}
+    for i in range(len(det)):
+        src = Path(det.extras(i)["image"]["source"]).name
+        by_source.setdefault(src, []).append(i)
+    if out.exists():
+        shutil.rmtree(out)
+    found, pck_hits, pck_total, kp_err, sil_iou = 0, 0, 0, [], []
+    with DatasetWriter(out) as w:
+        for i in range(len(gt)):
+            item = gt.item(i)
+            cands = by_source.get(Path(item.file_name).name, [])
+            best, best_iou = None, 0.0
+            for j in cands:
+                iou = _iou_box(det.bboxes[j], item.bbox)
+                if iou > best_iou:
+                    best, best_iou = j, iou
+            if best is None or best_iou < 0.5:
+                continue
+            found += 1
+            kd, kg = det.keypoints[best], item.keypoints
+            lab = kg[:, 2] > 0
+            both = lab & (kd[:, 2] > 0)
+            d = np.linalg.norm(kd[:, :2] - kg[:, :2], axis=-1)
+            thr = 0.1 * max(item.bbox[2], item.bbox[3])
+            pck_hits += int((both & (d <= thr)).sum())
+            pck_total += int(lab.sum())
+            kp_err += d[both].tolist()
+            gmask = gt.load_mask(i)[0] > 0
+            dmask = det.load_mask(best)[0] > 0
+            sil_iou.append(float((gmask & dmask).sum() / max((gmask | dmask).sum(), 1)))
+            mask = parts_from_keypoints(dmask, kd) if parts == "keypoints" else dmask
+            w.add(item.stem, kd, det.bboxes[best], item.width, item.height, K=item.K,
+                  image=(gt_dir / "images" / item.file_name).read_bytes(), mask=mask, file_name=item.file_name)  # fmt: skip
+            (out / "gt").mkdir(exist_ok=True)
+            shutil.copy(gt.gt_path(i), out / "gt" / (item.stem + ".npz"))
+    n = len(gt)
+    return {
+        "n": n,
+        "recall": found / n,
+        "pck_0.1": pck_hits / max(pck_total, 1),
+        "keypoint_error_px_median": float(np.median(kp_err)) if kp_err else None,
+        "silhouette_iou_mean": float(np.mean(sil_iou)) if sil_iou else None,
+    }
+
+
+def silhouette_dataset(gt_dir: Path, out: Path) -> Path:
+    """The gt annotations with the part masks merged into silhouettes (the photo path's default mask)."""
+    from everybody.data import Dataset, DatasetWriter
+
+    gt = Dataset(gt_dir)
+    if out.exists():
+        shutil.rmtree(out)
+    with DatasetWriter(out) as w:
+        for i in range(len(gt)):
+            it = gt.item(i)
+            w.add(it.stem, it.keypoints, it.bbox, it.width, it.height, K=it.K, mask=gt.load_mask(i)[0] > 0,
+                  image=(gt_dir / "images" / it.file_name).read_bytes(), file_name=it.file_name)  # fmt: skip
+            (out / "gt").mkdir(exist_ok=True)
+            shutil.copy(gt.gt_path(i), out / "gt" / (it.stem + ".npz"))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--split", default="standard")
+    ap.add_argument("--seed", type=int, default=204)
+    ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--parts", default="silhouette", choices=("silhouette", "keypoints"))
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--work", type=Path, default=None, help="working directory (default: the cache)")
+    ap.add_argument("--no-fit", action="store_true", help="detection scores only")
+    args = ap.parse_args()
+
+    from everybody.benchmark import dataset_dir
+    from everybody.evaluate import evaluate
+    from everybody.fit.run import FitConfig, fit_dataset
+    from everybody.photos import detect_photos
+
+    gt_dir = dataset_dir(args.split, args.n, args.seed)
+    work = args.work or gt_dir.parent / f"photo-{args.split}-n{args.n}-s{args.seed}"
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    det_dir = work / "detected-raw"
+    detect_photos([gt_dir / "images"], det_dir, progress=False)
+    t_detect = time.perf_counter() - t0
+    res: dict = {"split": args.split, "seed": args.seed, "parts": args.parts, "detect_seconds": round(t_detect, 1)}
+    res["detection"] = detection_dataset(gt_dir, det_dir, work / f"detected-{args.parts}", args.parts)
+    if not args.no_fit:
+        variants = {"gt_parts": gt_dir, "gt_silhouette": silhouette_dataset(gt_dir, work / "gt-silhouette"),
+                    "detected": work / f"detected-{args.parts}"}  # fmt: skip
+        for name, data in variants.items():
+            fits = work / f"fits-{name}-{args.parts}" if name == "detected" else work / f"fits-{name}"
+            if fits.exists():
+                shutil.rmtree(fits)
+            fit_dataset(data, fits, FitConfig(), batch_size=args.batch, progress=False)
+            ev = evaluate(fits, gt_dir, progress=False)
+            res[name] = {k: ev["mean"].get(k) for k in ("pve_t_sc", "pa_mpjpe", "pve_t", "mpjpe", "miou")}
+            res[name]["n"] = ev["n"]
+            res[name]["failures"] = len(ev["failures"])
+        g, d = res["gt_silhouette"]["pve_t_sc"], res["detected"]["pve_t_sc"]
+        res["pve_t_sc_ratio_detected_vs_gt_silhouette"] = d / g if g and d else None
+        g2 = res["gt_parts"]["pve_t_sc"]
+        res["pve_t_sc_ratio_detected_vs_gt_parts"] = d / g2 if g2 and d else None
+    json.dump(res, sys.stdout, indent=1)
+    print()
+
+
+if __name__ == "__main__":
+    main()
