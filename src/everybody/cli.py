@@ -111,6 +111,9 @@ def detect(
     from everybody.photos import detect_photos
 
     cfg = _photo_config(focal, parts, max_people, max_side)
+    missing = [p for p in images if not p.exists()]
+    if missing:
+        _fail(FileNotFoundError(f"{missing[0]}: no such file or directory"))
     try:
         stats = detect_photos(images, out, cfg)
     except (ValueError, OSError, MissingExtra) as e:
@@ -177,6 +180,9 @@ def fit(
         cfg = replace(cfg, p_step=replace(cfg.p_step, lr=p_lr))
     if q_lr is not None:
         cfg = replace(cfg, q_step=replace(cfg.q_step, lr=q_lr))
+    missing = [p for p in inputs if not p.exists()]
+    if missing:
+        _fail(FileNotFoundError(f"{missing[0]}: no such file or directory (expected a dataset directory or photos)"))
     is_dataset = len(inputs) == 1 and (inputs[0] / "annotations.json").is_file()
     photo_cfg = None if is_dataset else _photo_config(focal, parts, max_people, 2048)
     try:
