@@ -119,3 +119,38 @@ def test_focal_override(tmp_path):
     ds = Dataset(out)
     assert ds.K[0][0, 0] == pytest.approx(1234.0)
     assert ds.extras(0)["image"]["camera_source"] == "--focal"
+
+
+def test_detect_resumes_after_kill_9(tmp_path):
+    """A folder streamed by `everybody detect`, killed with SIGKILL midway, then rerun: every photo
+    is in the dataset exactly once and nothing is lost."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    src = tmp_path / "many"
+    src.mkdir()
+    small = Image.fromarray(_grace()).resize((192, 225))
+    for k in range(40):
+        small.save(src / f"p{k:03d}.jpg", quality=90)
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "everybody.cli", "detect", str(src), "--out", str(out)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (out / "photos.json").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    first = json.loads((out / "photos.json").read_text())["photos"] if (out / "photos.json").exists() else []
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    log = json.loads((out / "photos.json").read_text())["photos"]
+    sources = [rec["source"] for rec in log]
+    assert len(sources) == len(set(sources)) == 40
+    assert all(rec["status"] == "ok" for rec in log)
+    ds = Dataset(out)
+    assert sorted(ds.stems) == [f"p{k:03d}_p1" for k in range(40)]
+    assert len(first) < 40 or proc.returncode == 0  # the kill landed midway (or the run was faster)
+    assert not list(out.rglob("*.tmp"))

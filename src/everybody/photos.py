@@ -147,6 +147,8 @@ def detect_photos(
     paths = list_photos([Path(p) for p in inputs])
     roots = [Path(p) for p in inputs]
     writer = DatasetWriter(out)
+    for stale in [*out.rglob(".*.tmp"), *out.rglob("*.jpg.tmp")]:  # left by a killed run
+        stale.unlink(missing_ok=True)
     log = _Log(out)
     done_keys = set(log.records)
     old_by_source = log.by_source()
