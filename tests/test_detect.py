@@ -154,3 +154,22 @@ def test_detect_resumes_after_kill_9(tmp_path):
     assert sorted(ds.stems) == [f"p{k:03d}_p1" for k in range(40)]
     assert len(first) < 40 or proc.returncode == 0  # the kill landed midway (or the run was faster)
     assert not list(out.rglob("*.tmp"))
+
+
+def test_cli_detect_bad_file_among_good(tmp_path):
+    from typer.testing import CliRunner
+
+    from everybody.cli import app
+
+    good = tmp_path / "good.jpg"
+    Image.fromarray(_grace()).save(good)
+    txt = tmp_path / "notes.txt"
+    txt.write_text("hello")
+    trunc = tmp_path / "cut.jpg"
+    trunc.write_bytes(good.read_bytes()[:2000])
+    r = CliRunner().invoke(app, ["detect", str(good), str(txt), str(trunc), "--out", str(tmp_path / "ds")])
+    assert r.exit_code == 0, r.output
+    assert "1 people in 1 photos" in r.output and "2 unreadable" in r.output
+    assert "notes.txt" in r.output and "cut.jpg" in r.output
+    r = CliRunner().invoke(app, ["detect", str(tmp_path / "nope"), "--out", str(tmp_path / "ds2")])
+    assert r.exit_code == 2 and "nope" in r.output

@@ -72,6 +72,10 @@ class Person:
 
 
 def _mediapipe():
+    import os
+
+    os.environ.setdefault("GLOG_minloglevel", "2")  # MediaPipe's C++ warnings, before it loads
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     try:
         import mediapipe as mp  # noqa: F401 - heavy import, only when detecting
     except ImportError as e:
@@ -81,21 +85,44 @@ def _mediapipe():
     return mp
 
 
+class _quiet_stderr:
+    """Silence file descriptor 2 (MediaPipe's C++ logging writes there before any log setting
+    applies); Python exceptions are unaffected."""
+
+    def __enter__(self) -> None:
+        import os
+        import sys
+
+        try:
+            sys.stderr.flush()
+            self._saved = os.dup(2)
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, 2)
+            os.close(null)
+        except OSError:
+            self._saved = None
+
+    def __exit__(self, *exc: object) -> None:
+        import os
+
+        if self._saved is not None:
+            os.dup2(self._saved, 2)
+            os.close(self._saved)
+
+
 class PersonDetector:
     """A BlazePose instance (static images, "full" model, segmentation on); reuse it across photos."""
 
     def __init__(self, config: DetectConfig | None = None) -> None:
         self.config = config or DetectConfig()
         mp = _mediapipe()
-        import os
-
-        os.environ.setdefault("GLOG_minloglevel", "2")
-        self._pose = mp.solutions.pose.Pose(
-            static_image_mode=True,
-            model_complexity=1,  # the only landmark model inside the wheel
-            enable_segmentation=True,
-            min_detection_confidence=self.config.min_detection,
-        )
+        with _quiet_stderr():
+            self._pose = mp.solutions.pose.Pose(
+                static_image_mode=True,
+                model_complexity=1,  # the only landmark model inside the wheel
+                enable_segmentation=True,
+                min_detection_confidence=self.config.min_detection,
+            )
 
     def close(self) -> None:
         self._pose.close()
@@ -108,7 +135,8 @@ class PersonDetector:
 
     def _once(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """One BlazePose call: (33, 4) landmarks (x px, y px, z, visibility) and (H, W) mask probability."""
-        res = self._pose.process(np.ascontiguousarray(rgb))
+        with _quiet_stderr():
+            res = self._pose.process(np.ascontiguousarray(rgb))
         if res.pose_landmarks is None:
             return None
         H, W = rgb.shape[:2]

@@ -140,19 +140,31 @@ def detect_photos(
     from tqdm import tqdm
 
     from everybody.data import DatasetWriter
-    from everybody.data.photo import PhotoError, list_photos, photo_stem, read_photo
+    from everybody.data.photo import PhotoError, collect_photos, read_photo
 
     cfg = config or PhotoConfig()
     out = Path(out_dir)
-    paths = list_photos([Path(p) for p in inputs])
-    roots = [Path(p) for p in inputs]
+    bad_inputs: list[dict[str, str]] = []
+    named: list[Path] = []
+    for p in inputs:  # a file input that is not named like a photo is one bad item, not a bad run
+        try:
+            collect_photos([p])
+            named.append(Path(p))
+        except PhotoError as e:
+            if not Path(p).is_file():
+                raise
+            bad_inputs.append({"source": str(p), "error": str(e)})
+    pairs = collect_photos(named) if named else []
+    paths = [f for f, _ in pairs]
+    stems = {f: s for f, s in pairs}
     writer = DatasetWriter(out)
     for stale in [*out.rglob(".*.tmp"), *out.rglob("*.jpg.tmp")]:  # left by a killed run
         stale.unlink(missing_ok=True)
     log = _Log(out)
     done_keys = set(log.records)
     old_by_source = log.by_source()
-    stats = {"photos": len(paths), "people": 0, "no_person": 0, "failed": [], "skipped": 0, "dataset": str(out)}
+    stats = {"photos": len(paths) + len(bad_inputs), "people": 0, "no_person": 0, "failed": list(bad_inputs),
+             "skipped": 0, "dataset": str(out)}  # fmt: skip
     detector: PersonDetector | None = None
     bar = tqdm(total=len(paths), desc="detect", unit="photo", disable=not progress)
     pending = 0
@@ -179,8 +191,7 @@ def detect_photos(
                 log.records.pop(old["key"], None)
                 for s in old.get("people", []):
                     writer.remove(s)
-            root = next((r for r in roots if r.is_dir() and path.is_relative_to(r)), path.parent)
-            stem = photo_stem(path, root)
+            stem = stems[path]
             rec: dict[str, Any] = {"key": key, "source": source, "stem": stem, "people": []}
             t0 = time.perf_counter()
             try:

@@ -45,21 +45,29 @@ def fit_photos(
     """Detect every person in ``inputs`` (photos and/or folders), fit each, write the outputs.
 
     Returns ``{"detect": detect_photos' stats, "fit": the fit summary, "people": per-person
-    output rows, "table": the measurements as text, "report": path of report.html}``.
+    output rows, "table": the measurements as text, "report": path of report.html, "seconds":
+    wall time of each stage}``.
     """
+    import time
+
     from everybody.data import Dataset
     from everybody.viz.person import format_measurements_table, write_person_outputs
     from everybody.viz.report import write_report
 
     out = Path(out_dir)
     data_dir = out / DATASET_SUBDIR
+    t0 = time.perf_counter()
     stats = detect_photos(inputs, data_dir, photo_config, progress=progress)
+    t1 = time.perf_counter()
     if len(Dataset(data_dir)) == 0:
         summary: dict[str, Any] = {"method": (fit_config or FitConfig()).method, "items": []}
     else:
         summary = fit_dataset(data_dir, out, fit_config, regressor=regressor, batch_size=batch_size, device=device,
                               progress=progress, limit=limit)  # fmt: skip
+    t2 = time.perf_counter()
     rows = write_person_outputs(data_dir, out, out, mesh_format=mesh_format, height_m=height_m, progress=progress)
     report = write_report(rows, out)
+    t3 = time.perf_counter()
+    seconds = {"detect": t1 - t0, "fit": t2 - t1, "outputs": t3 - t2}
     return {"detect": stats, "fit": summary, "people": rows, "table": format_measurements_table(rows),
-            "report": str(report)}  # fmt: skip
+            "report": str(report), "seconds": {k: round(v, 3) for k, v in seconds.items()}}  # fmt: skip

@@ -107,7 +107,7 @@ class PhotoNotFound(PhotoError, FileNotFoundError):
         return str(self.args[0]) if self.args else ""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # eq=False: compared (and hashed) by identity, rgb being an array
 class Photo:
     """An upright RGB photo and what is known about how it maps to the file.
 
