@@ -117,6 +117,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--work", type=Path, default=None, help="working directory (default: the cache)")
     ap.add_argument("--no-fit", action="store_true", help="detection scores only")
+    ap.add_argument("--refit-gt", action="store_true", help="redo the fits from the gt annotations too")
     args = ap.parse_args()
 
     from everybody.benchmark import dataset_dir
@@ -129,6 +130,8 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     det_dir = work / "detected-raw"
+    if det_dir.exists():
+        shutil.rmtree(det_dir)
     detect_photos([gt_dir / "images"], det_dir, progress=False)
     t_detect = time.perf_counter() - t0
     res: dict = {"split": args.split, "seed": args.seed, "parts": args.parts, "detect_seconds": round(t_detect, 1)}
@@ -138,8 +141,8 @@ def main() -> None:
                     "detected": work / f"detected-{args.parts}"}  # fmt: skip
         for name, data in variants.items():
             fits = work / f"fits-{name}-{args.parts}" if name == "detected" else work / f"fits-{name}"
-            if fits.exists():
-                shutil.rmtree(fits)
+            if fits.exists() and (name == "detected" or args.refit_gt):
+                shutil.rmtree(fits)  # the fits from gt annotations are reused (resumed) unless --refit-gt
             fit_dataset(data, fits, FitConfig(), batch_size=args.batch, progress=False)
             ev = evaluate(fits, gt_dir, progress=False)
             res[name] = {k: ev["mean"].get(k) for k in ("pve_t_sc", "pa_mpjpe", "pve_t", "mpjpe", "miou")}

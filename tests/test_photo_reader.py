@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image, ImageFile
+from PIL import Image, ImageFile, ImageOps
 
 from everybody.data.errors import DataError
 from everybody.data.photo import (
@@ -137,6 +137,17 @@ def test_rgb_png_roundtrip(tmp_path: Path) -> None:
     assert ph.size == (60, 40) and ph.K() is None
 
 
+@pytest.mark.parametrize("ext,kw", [(".bmp", {}), (".tif", {}), (".tiff", {"compression": "tiff_lzw"}),
+                                    (".webp", {"lossless": True}), (".jpeg", {"quality": 98, "subsampling": 0})])
+def test_formats(tmp_path: Path, ext: str, kw: dict) -> None:
+    a = _quadrants()
+    f = tmp_path / f"q{ext}"
+    Image.fromarray(a).save(f, **kw)
+    ph = read_photo(f)
+    assert ph.rgb.shape == a.shape and ph.rgb.dtype == np.uint8
+    assert np.abs(ph.rgb.astype(int) - a).mean() < 3
+
+
 def test_cmyk_jpeg(tmp_path: Path) -> None:
     f = tmp_path / "cmyk.jpg"
     Image.new("CMYK", (32, 24), (0, 255, 255, 0)).save(f, "JPEG", quality=95)  # pure red in CMYK
@@ -255,6 +266,8 @@ def test_exif_orientation(tmp_path: Path, orientation: int) -> None:
     ph = read_photo(f)
     assert ph.rgb.shape == (40, 60, 3) and ph.original_size == (60, 40)
     np.testing.assert_array_equal(ph.rgb, a)
+    with Image.open(f) as im:  # Pillow's own reading of the tag agrees
+        np.testing.assert_array_equal(np.asarray(ImageOps.exif_transpose(im).convert("RGB")), a)
 
 
 def test_exif_orientation_jpeg_with_downscale(tmp_path: Path) -> None:

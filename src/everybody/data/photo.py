@@ -177,6 +177,8 @@ def read_photo(
         raise PhotoError(p, f"too many pixels, refused as a possible decompression bomb: {e}") from None
     except MemoryError:
         raise PhotoError(p, "out of memory while decoding") from None
+    except PermissionError:
+        raise PhotoError(p, "permission denied") from None
     except (OSError, SyntaxError, ValueError, EOFError, IndexError, TypeError, KeyError) as e:
         raise PhotoError(p, f"cannot decode ({_reason(e)})") from None
 
@@ -320,9 +322,10 @@ def focal_px_from_exif(exif: Image.Exif | dict, size: tuple[int, int]) -> float 
     Preferred: ``FocalLengthIn35mmFilm`` f35, the focal length that gives the same field of view
     on a 36 x 24 mm frame, compared along the diagonal: f_px = f35 * hypot(W, H) / 43.27. Else
     ``FocalLength`` (mm) times ``FocalPlaneXResolution`` (pixels per ``FocalPlaneResolutionUnit``),
-    rescaled by W / ``PixelXDimension`` when the file was resized after the camera wrote it.
-    None when neither is present, or when the result is implausible (a field of view of the longest
-    side outside ~2..136 degrees). The diagonal is invariant under the EXIF rotation.
+    rescaled by the ratio of the longest sides to ``PixelXDimension`` / ``PixelYDimension`` when the
+    file was resized after the camera wrote it. The first of the two that is plausible (a field of
+    view of the longest side within ~2..136 degrees) is returned, else None (also when neither tag
+    is present). The diagonal, and so the result, is invariant under the EXIF rotation.
     """
     W, H = size
     long_side = max(W, H)

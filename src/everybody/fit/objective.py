@@ -7,6 +7,7 @@ square crop around the person (``Targets.crop_size`` px) where the soft renderer
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -15,6 +16,9 @@ from everybody import losses
 from everybody.body.base import BodyModel
 from everybody.camera import project_camera_points
 from everybody.priors import AnnyPosePrior, AnnyShapePrior
+
+
+UPRIGHT_TOLERANCE = math.radians(10.0)
 
 
 @dataclass
@@ -27,6 +31,9 @@ class Targets:
     present: (B, 6) parts annotated; has_mask: (B,) whether a mask exists at all.
     valid: (B, 1, S, S) 1 where the mask crop's pixel lies inside the image, 0 outside: a
     person cut by the frame has unknown pixels there, which L_shape leaves out (None = all valid).
+    hips_unseen, legs_unseen: (B,) bool, no hip (no knee and no ankle) keypoint labelled, as in
+    a portrait: the torso's lean towards the camera and the legs' length are then unobservable,
+    and the objective adds the ``upright`` and ``unseen_shape`` priors for those items.
     silhouette, fg: in a batch that mixes part masks and silhouettes, (B,) bool marks the
     silhouette items and (B, 1, S, S) holds every item's foreground; those items are scored
     against ``fg`` (None otherwise).
@@ -49,6 +56,8 @@ class Targets:
     fg: torch.Tensor | None = None
     pixel_scale: torch.Tensor | None = None
     valid: torch.Tensor | None = None
+    hips_unseen: torch.Tensor | None = None
+    legs_unseen: torch.Tensor | None = None
 
     def image_K(self) -> torch.Tensor:
         """(B, 3, 3) intrinsics in the image's own pixels (``K`` undone by ``pixel_scale``)."""
@@ -77,6 +86,8 @@ class LossWeights:
     shape_prior: float = 10.0
     theta: float = 30.0
     cam_scale: float = 1.0
+    upright: float = 300.0  # items without hips: torso pitch beyond UPRIGHT_TOLERANCE, radians^2
+    unseen_shape: float = 10.0  # items without legs: height and proportions held at the prior mean
 
 
 @dataclass
@@ -120,6 +131,7 @@ class Objective:
             "pose_prior": self.pose_prior(pose),
             "shape_prior": self.shape_prior(shape),
         }
+        terms.update(self._unseen_priors(out.joints, shape, targets))
         if use_shape_loss and targets.masks is not None:
             verts = self.body.render_vertices(out.vertices) if self.render.surface_offsets else out.vertices
             vpix, vdepth = render.project_perspective(verts, targets.K_crop)
@@ -137,6 +149,30 @@ class Objective:
                 l_shape = torch.where(targets.silhouette, l_sil, l_shape)
             terms["shape"] = torch.where(targets.has_mask, l_shape, torch.zeros_like(l_shape))
         return terms
+
+    def _unseen_priors(self, joints: torch.Tensor, shape: torch.Tensor, targets: Targets) -> dict[str, torch.Tensor]:
+        """Priors for what a photo cut at the waist cannot show (``Targets.hips_unseen``/``legs_unseen``).
+
+        upright: the torso axis (mid-hip to mid-shoulder, camera frame) tilted towards or away from
+        the camera by more than ``UPRIGHT_TOLERANCE`` costs the squared excess angle (radians);
+        people in photos mostly stand or sit upright and cameras are mostly level, and nothing
+        else in the objective tells the lean when the hips are not seen. unseen_shape: the height
+        and proportions phenotypes (leg length, stature) held near the shape prior's mean,
+        squared distance in units of 0.05.
+        """
+        out: dict[str, torch.Tensor] = {}
+        if targets.hips_unseen is not None and bool(targets.hips_unseen.any()):
+            up = (joints[:, 5] + joints[:, 6] - joints[:, 11] - joints[:, 12]) / 2
+            pitch = torch.atan2(-up[:, 2], (-up[:, 1]).clamp_min(1e-6))
+            excess = torch.relu(pitch.abs() - UPRIGHT_TOLERANCE)
+            out["upright"] = torch.where(targets.hips_unseen, excess.square(), torch.zeros_like(excess))
+        names = list(getattr(self.body, "shape_names", []))
+        if targets.legs_unseen is not None and bool(targets.legs_unseen.any()) and {"height", "proportions"} <= set(names):
+            idx = [names.index("height"), names.index("proportions")]
+            mean = self.shape_prior.mean[idx]
+            d = ((shape[:, idx] - mean) / 0.05).square().sum(-1)
+            out["unseen_shape"] = torch.where(targets.legs_unseen, d, torch.zeros_like(d))
+        return out
 
     def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
         """Weighted sum of the terms present, (B,)."""

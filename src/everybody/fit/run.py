@@ -138,8 +138,13 @@ def build_targets(batch: dict, regressor: torch.nn.Module, mask_crop: int, devic
         present = parts.flatten(2).amax(-1) > 0
         K_crop = crop_intrinsics(K_fit, boxes, mask_crop)
         valid = _inside_image(boxes_img, batch["size"], mask_crop)
+    seen = kp[..., 2] > 0
+    hips_unseen = ~(seen[:, 11] | seen[:, 12])
+    legs_unseen = ~seen[:, 13:17].any(-1)
     t = Targets(keypoints=kp_fit, K=K_fit, boxes=boxes, proxy=proxy, K_crop=K_crop, masks=masks, present=present,
-                has_mask=has_mask, silhouette=sil_items, fg=fg_all, pixel_scale=scale, valid=valid)  # fmt: skip
+                has_mask=has_mask, silhouette=sil_items, fg=fg_all, pixel_scale=scale, valid=valid,
+                hips_unseen=hips_unseen if bool(hips_unseen.any()) else None,
+                legs_unseen=legs_unseen if bool(legs_unseen.any()) else None)  # fmt: skip
     return t.to(device)
 
 
