@@ -141,9 +141,10 @@ def main() -> None:
                     "detected": work / f"detected-{args.parts}"}  # fmt: skip
         for name, data in variants.items():
             fits = work / f"fits-{name}-{args.parts}" if name == "detected" else work / f"fits-{name}"
-            if fits.exists() and (name == "detected" or args.refit_gt):
-                shutil.rmtree(fits)  # the fits from gt annotations are reused (resumed) unless --refit-gt
-            fit_dataset(data, fits, FitConfig(), batch_size=args.batch, progress=False)
+            reuse = name != "detected" and not args.refit_gt and (fits / "fits" / "summary.json").exists()
+            if not reuse:  # the fits from gt annotations are kept from an earlier run unless --refit-gt
+                shutil.rmtree(fits, ignore_errors=True)
+                fit_dataset(data, fits, FitConfig(), batch_size=args.batch, progress=False)
             ev = evaluate(fits, gt_dir, progress=False)
             res[name] = {k: ev["mean"].get(k) for k in ("pve_t_sc", "pa_mpjpe", "pve_t", "mpjpe", "miou")}
             res[name]["n"] = ev["n"]

@@ -95,3 +95,36 @@ def test_large_images_are_fitted_in_normalised_pixels(mixed):
     assert float(t.pixel_scale[0]) < 1 and float(t.boxes[0, 2]) == pytest.approx(320.0, rel=1e-4)
     assert torch.allclose(t.image_K(), batch["K"].float(), rtol=1e-5)
     assert torch.allclose(t.keypoints[..., :2] / t.pixel_scale[:, None, None], batch["keypoints"][..., :2], rtol=1e-5)
+
+
+def test_priors_for_a_waist_cut_person():
+    """Without hips the torso's lean is held near upright; without legs, height and proportions
+    stay at the prior's mean; people with hips and legs get neither term."""
+    import math
+
+    import everybody as eb
+    from everybody.fit.objective import Objective, Targets
+
+    body = eb.body.load("anny", topology="notoes_collapse10pc")
+    obj = Objective(body)
+    pose = body.zero_pose(2)
+    pose[:, 0] = body.upright_orient
+    lean = torch.tensor([math.radians(40.0), 0.0, 0.0])  # about the camera's x axis
+    import roma
+
+    R = roma.rotvec_to_rotmat(lean) @ roma.rotvec_to_rotmat(pose[1, 0])
+    pose[1, 0] = roma.rotmat_to_rotvec(R)
+    shape = body.mean_shape(2)
+    shape[:, 4] += 0.2  # taller than the prior's mean
+    transl = torch.tensor([[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]])
+    K = torch.tensor([[500.0, 0, 128], [0, 500.0, 128], [0, 0, 1]]).expand(2, 3, 3)
+    kp = torch.zeros(2, 17, 3)
+    t = Targets(keypoints=kp, K=K, boxes=torch.tensor([[128.0, 128, 200]] * 2), proxy=torch.zeros(2, 24, 8, 8),
+                hips_unseen=torch.tensor([True, True]), legs_unseen=torch.tensor([True, False]))  # fmt: skip
+    terms = obj.terms(pose, shape, transl, t, use_shape_loss=False)
+    assert float(terms["upright"][0]) < 1e-4  # standing straight: inside the tolerance
+    assert float(terms["upright"][1]) == pytest.approx(math.radians(30.0) ** 2, rel=0.15)
+    assert float(terms["unseen_shape"][0]) == pytest.approx((0.2 / 0.05) ** 2, rel=1e-3)
+    assert float(terms["unseen_shape"][1]) == 0.0
+    none = Targets(keypoints=kp, K=K, boxes=t.boxes, proxy=t.proxy)
+    assert "upright" not in obj.terms(pose, shape, transl, none, use_shape_loss=False)

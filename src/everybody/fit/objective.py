@@ -86,7 +86,7 @@ class LossWeights:
     shape_prior: float = 10.0
     theta: float = 30.0
     cam_scale: float = 1.0
-    upright: float = 300.0  # items without hips: torso pitch beyond UPRIGHT_TOLERANCE, radians^2
+    upright: float = 3000.0  # items without hips: torso pitch beyond UPRIGHT_TOLERANCE, radians^2
     unseen_shape: float = 10.0  # items without legs: height and proportions held at the prior mean
 
 
