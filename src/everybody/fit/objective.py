@@ -17,7 +17,6 @@ from everybody.body.base import BodyModel
 from everybody.camera import project_camera_points
 from everybody.priors import AnnyPosePrior, AnnyShapePrior
 
-
 UPRIGHT_TOLERANCE = math.radians(10.0)
 
 
