@@ -42,7 +42,8 @@ def detection_dataset(gt_dir: Path, det_dir: Path, out: Path, parts: str) -> dic
     eval); returns the detection scores. Items with no matching detection are left out (they count
     as failures in eval)."""
     from everybody.data import Dataset, DatasetWriter
-    from everybody.data.parts_from_keypoints import parts_from_keypoints
+    from everybody.detect import Person
+    from everybody.photos import _mask_of
 
     gt = Dataset(gt_dir)
     det = Dataset(det_dir)
@@ -76,7 +77,7 @@ def detection_dataset(gt_dir: Path, det_dir: Path, out: Path, parts: str) -> dic
             gmask = gt.load_mask(i)[0] > 0
             dmask = det.load_mask(best)[0] > 0
             sil_iou.append(float((gmask & dmask).sum() / max((gmask | dmask).sum(), 1)))
-            mask = parts_from_keypoints(dmask, kd) if parts == "keypoints" else dmask
+            mask = _mask_of(Person(keypoints=kd, scores=np.ones(17), mask=dmask, bbox=det.bboxes[best], score=1.0), parts)
             w.add(item.stem, kd, det.bboxes[best], item.width, item.height, K=item.K,
                   image=(gt_dir / "images" / item.file_name).read_bytes(), mask=mask, file_name=item.file_name)  # fmt: skip
             (out / "gt").mkdir(exist_ok=True)
@@ -113,7 +114,7 @@ def main() -> None:
     ap.add_argument("--split", default="standard")
     ap.add_argument("--seed", type=int, default=204)
     ap.add_argument("--n", type=int, default=100)
-    ap.add_argument("--parts", default="silhouette", choices=("silhouette", "keypoints"))
+    ap.add_argument("--parts", default="auto", choices=("auto", "silhouette", "keypoints"))
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--work", type=Path, default=None, help="working directory (default: the cache)")
     ap.add_argument("--no-fit", action="store_true", help="detection scores only")

@@ -7,8 +7,9 @@ person per image), stem ``<photo stem>_p<k>`` with k = 1, 2, ... by decreasing b
 
 * ``images/<stem>.jpg``: the photo as read (people of one photo share the pixels, as hard links
   where the file system allows);
-* ``masks/<stem>.png``: the person's silhouette (255), or six parts derived from it and the
-  keypoints with ``parts="keypoints"``;
+* ``masks/<stem>.png``: six parts derived from the person's silhouette and keypoints
+  (``everybody.data.parts_from_keypoints``) where the torso is seen, both shoulders and both
+  hips (``parts="auto"``, the default), else the silhouette (255); ``parts="keypoints"`` / ``"silhouette"`` force one;
 * annotations.json: COCO-17 keypoints with v from BlazePose's visibilities, the bbox, and the
   camera: ``--focal`` (pixels of the original photo) if given, else the EXIF focal length,
   else f = max(W, H) pixels (about 53 degrees across the longer side, as
@@ -40,7 +41,12 @@ from everybody.io_utils import atomic_write_json
 __all__ = ["PhotoConfig", "detect_photos", "PHOTOS_LOG", "person_stem"]
 
 PHOTOS_LOG = "photos.json"
-PartsMode = Literal["silhouette", "keypoints"]
+PartsMode = Literal["auto", "silhouette", "keypoints"]
+# "auto" derives six parts where the torso is seen (both shoulders and both hips labelled),
+# else keeps the silhouette: without hips (a portrait cut at the waist) the torso / arm split
+# would be guesswork. On the validation renders derived parts beat the silhouette
+# (README, "Part masks from a photo").
+_TORSO_JOINTS = (5, 6, 11, 12)
 
 
 @dataclass(frozen=True)
@@ -50,7 +56,7 @@ class PhotoConfig:
     detect: DetectConfig = field(default_factory=DetectConfig)
     max_side: int = 2048  # longest side of the stored (and detected) image, pixels
     focal_px: float | None = None  # focal length in pixels of the original photo (overrides EXIF)
-    parts: PartsMode = "silhouette"  # mask written per person
+    parts: PartsMode = "auto"  # mask written per person (see PartsMode)
     jpeg_quality: int = 95
     flush_every: int = 16
 
@@ -86,6 +92,8 @@ def _camera(photo: Any, cfg: PhotoConfig) -> tuple[np.ndarray, str]:
 
 
 def _mask_of(person: Person, mode: PartsMode) -> np.ndarray:
+    if mode == "auto":
+        mode = "keypoints" if bool((person.keypoints[list(_TORSO_JOINTS), 2] > 0).all()) else "silhouette"
     if mode == "silhouette":
         return person.mask
     from everybody.data.parts_from_keypoints import parts_from_keypoints
