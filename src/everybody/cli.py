@@ -11,6 +11,21 @@ import typer
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Unbiased human mesh recovery (OMR, SMPLify, EFT).")
 
 
+@app.callback()
+def _options(
+    threads: int = typer.Option(
+        None, "--threads", help="CPU threads (default: $EVERYBODY_THREADS, else the CPUs this process may use)"
+    ),
+) -> None:
+    """Options for every command (give them before the command: everybody --threads 1 fit ...)."""
+    if threads is not None:
+        if threads < 1:
+            _fail(ValueError(f"--threads {threads}: expected >= 1"))
+        from everybody import configure_threads
+
+        configure_threads(threads)
+
+
 def _fail(e: Exception) -> None:
     typer.echo(f"error: {e}", err=True)
     raise typer.Exit(2)
@@ -87,8 +102,8 @@ def _photo_config(focal: float | None, parts: str, max_people: int, max_side: in
     from everybody.detect import DetectConfig
     from everybody.photos import PhotoConfig
 
-    if parts not in ("silhouette", "keypoints"):
-        _fail(ValueError(f"--parts {parts!r}: expected 'silhouette' or 'keypoints'"))
+    if parts not in ("auto", "silhouette", "keypoints"):
+        _fail(ValueError(f"--parts {parts!r}: expected 'auto', 'silhouette' or 'keypoints'"))
     if focal is not None and not focal > 0:
         _fail(ValueError(f"--focal {focal}: expected a focal length in pixels > 0"))
     if max_people < 1 or max_side < 64:
@@ -102,7 +117,7 @@ def detect(
     images: list[Path] = typer.Argument(..., help="photos and/or folders of photos"),
     out: Path = typer.Option(..., help="dataset directory to write (FORMAT.md)"),
     focal: float = typer.Option(None, help="focal length in pixels of the original photos (default: EXIF, else max(W, H))"),
-    parts: str = typer.Option("silhouette", help="mask per person: silhouette | keypoints (six parts from it and the keypoints)"),
+    parts: str = typer.Option("auto", help="mask per person: auto | keypoints (six parts from the silhouette and keypoints) | silhouette"),
     max_people: int = typer.Option(6, help="people per photo at most"),
     max_side: int = typer.Option(2048, help="photos are downscaled to this longest side"),
 ) -> None:
@@ -150,7 +165,7 @@ def fit(
     mesh_format: str = typer.Option("obj", help="photos: mesh files as obj | ply | glb (metres, Y up)"),
     height: float = typer.Option(None, help="photos: the person's true height in metres (fixes the scale)"),
     focal: float = typer.Option(None, help="photos: focal length in pixels (default: EXIF, else max(W, H))"),
-    parts: str = typer.Option("silhouette", help="photos: mask per person, silhouette | keypoints"),
+    parts: str = typer.Option("auto", help="photos: mask per person, auto | keypoints | silhouette"),
     max_people: int = typer.Option(6, help="photos: people per photo at most"),
 ) -> None:
     """Fit a body mesh to every person: of a dataset (keypoints + masks), or of photos (detected first).
