@@ -590,6 +590,7 @@ def test_fit_writer_and_reader(tmp_path: Path) -> None:
     w3 = FitWriter(tmp_path, "omr", {"lr": 1e-4, "schedule": "5P4Q"})
     w3.fail("b", "oops")
     assert not (tmp_path / "fits" / "b.npz").exists()
+    w3.close()  # an open writer holds the directory's lock
     with pytest.raises(DataError, match="holds fits of 'omr', not 'eft'"):
         FitWriter(tmp_path, "eft", {})
     with pytest.raises(DataError, match="settings: differ"):

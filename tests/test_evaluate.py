@@ -171,16 +171,17 @@ def test_missing_and_failed_fits_are_failures(tmp_path: Path, bodies: dict) -> N
     assert "1 of 3" in table and "2 failures" in table
 
 
-def test_corrupt_fit_is_a_failure_and_bad_gt_raises(tmp_path: Path, bodies: dict) -> None:
+def test_corrupt_fit_and_bad_gt_are_item_failures(tmp_path: Path, bodies: dict) -> None:
     ds = _dataset(tmp_path, bodies, masks=False)
     fd = _fits(tmp_path, bodies)
     np.savez(fd / "fits" / "a.npz", joints3d=np.zeros((17, 3), np.float32))
     res = E.evaluate(fd, ds, progress=False)
     assert res["n"] == 2
-    assert res["failures"][0]["stem"] == "a" and res["failures"][0]["reason"].endswith("a.npz: vertices: missing field")
-    np.savez(ds / "gt" / "b.npz", joints3d=np.zeros((16, 3), np.float32))
-    with pytest.raises(E.EvalInputError, match=r"b\.npz: joints3d: expected a numeric \(17, 3\) array"):
-        E.evaluate(fd, ds, progress=False)
+    assert res["failures"][0]["stem"] == "a" and res["failures"][0]["reason"].endswith("a.npz: vertices: missing")
+    np.savez(ds / "gt" / "b.npz", joints3d=np.zeros((16, 3), np.float32))  # one bad gt file: only b fails
+    res = E.evaluate(fd, ds, progress=False)
+    assert res["n"] == 1 and res["n_gt"] == 3 and [it["stem"] for it in res["items"]] == ["c"]
+    assert any(f["stem"] == "b" and "b.npz" in f["reason"] for f in res["failures"])
     with pytest.raises(FileNotFoundError, match="annotations.json"):
         E.evaluate(fd, tmp_path / "run", progress=False)
 

@@ -31,6 +31,67 @@ def _fail(e: Exception) -> None:
     raise typer.Exit(2)
 
 
+def _deep_error(e: Exception, where) -> None:
+    """A RecursionError / OverflowError of a reader (a 100 000-deep JSON, an id of 10**30) as a usage error."""
+    kind = "nested too deeply" if isinstance(e, RecursionError) else f"a number is out of range ({e})"
+    _fail(ValueError(f"{where}: {kind}"))
+
+
+def _check_range(option: str, value, lo=None, hi=None, what: str = "") -> None:
+    """One-line usage error (exit 2) naming the option when value is outside [lo, hi]."""
+    import math
+
+    if value is None:
+        return
+    bad = isinstance(value, float) and not math.isfinite(value)
+    bad = bad or (lo is not None and value < lo) or (hi is not None and value > hi)
+    if bad:
+        if lo is not None and hi is not None:
+            rng = f"{lo} to {hi}"
+        elif lo is not None:
+            rng = f">= {lo}"
+        else:
+            rng = f"<= {hi}"
+        _fail(ValueError(f"{option} {value}: expected {what + ' ' if what else ''}{rng}"))
+
+
+def _check_lr(option: str, value: float | None) -> None:
+    import math
+
+    if value is not None and not (math.isfinite(value) and 0 < value <= 10):
+        _fail(ValueError(f"{option} {value}: expected a learning rate > 0 and <= 10"))
+
+
+def _check_device(device: str) -> str:
+    """'cpu', or 'cuda' / 'cuda:N' for a CUDA device this machine has; else a usage error."""
+    import re
+
+    m = re.fullmatch(r"cpu|cuda(?::(\d+))?", device.strip())
+    if not m:
+        _fail(ValueError(f"--device {device!r}: expected 'cpu', 'cuda' or 'cuda:N'"))
+    if device.startswith("cuda"):
+        import torch
+
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if n == 0:
+            _fail(ValueError(f"--device {device!r}: no CUDA device is available (use --device cpu)"))
+        if m.group(1) is not None and int(m.group(1)) >= n:
+            _fail(ValueError(f"--device {device!r}: this machine has {n} CUDA device(s), cuda:0 to cuda:{n - 1}"))
+    return device.strip()
+
+
+def _check_schedule(schedule: str) -> None:
+    from everybody.fit.omr import parse_schedule
+    from everybody.fit.run import MAX_SCHEDULE_STEPS
+
+    try:
+        steps = parse_schedule(schedule)
+    except ValueError as e:
+        _fail(ValueError(f"--schedule: {e}"))
+    if steps.count("P") > MAX_SCHEDULE_STEPS:
+        _fail(ValueError(f"--schedule {schedule!r}: at most {MAX_SCHEDULE_STEPS}P{MAX_SCHEDULE_STEPS}Q"))
+
+
 @app.command()
 def synth(
     out: Path = typer.Argument(..., help="output dataset directory"),
@@ -47,16 +108,25 @@ def synth(
     """Generate a synthetic dataset with exact ground truth (FORMAT.md layout)."""
     from dataclasses import fields, replace
 
-    from everybody.data.synth import SynthConfig, generate
+    from everybody.data.synth import SPLITS, SynthConfig, generate
 
+    if split not in SPLITS:
+        _fail(ValueError(f"--split {split!r}: expected one of {', '.join(SPLITS)}"))
+    _check_range("--n", n, 0, 10_000_000, "a number of items")
+    _check_range("--seed", seed, 0, 2**63 - 1)
+    _check_range("--size", size, 16, 4096, "an image side in pixels")
+    _check_range("--batch", batch, 1, 1024)
+    _check_range("--kp-jitter", kp_jitter, 0.0, 1.0, "a fraction of the box size")
+    _check_range("--kp-drop", kp_drop, 0.0, 1.0, "a probability")
+    _check_range("--mask-noise", mask_noise, 0, 64, "a radius in pixels")
     cfg = SynthConfig()
     names = {f.name for f in fields(SynthConfig)}
     over = {"image_size": size, "clean": clean, "batch_size": batch}
     for key, val in {"kp_jitter": kp_jitter, "kp_drop": kp_drop, "mask_noise": mask_noise}.items():
         if val is not None:
             over[key] = val
-    cfg = replace(cfg, **{k: v for k, v in over.items() if k in names})
     try:
+        cfg = replace(cfg, **{k: v for k, v in over.items() if k in names})
         summary = generate(out, split=split, n=n, seed=seed, config=cfg, progress=True)
     except (ValueError, OSError) as e:
         _fail(e)
@@ -78,21 +148,31 @@ def train(
     device: str = typer.Option("cpu"),
 ) -> None:
     """Train (or retrain) the proxy-input regressor on dataset directories."""
+    import pickle
     from dataclasses import fields, replace
 
     from everybody.regressor.train import TrainConfig
     from everybody.regressor.train import train as run_train
 
+    _check_range("--epochs", epochs, 1, 100_000)
+    _check_range("--batch", batch, 1, 4096)
+    _check_lr("--lr", lr)
+    _check_range("--seed", seed, 0, 2**63 - 1)
+    _check_range("--time-limit", time_limit, 1e-3, None, "seconds")
+    _check_range("--max-steps", max_steps, 1, None)
+    device = _check_device(device)
     cfg = TrainConfig(data=[d for d in data.split(",") if d], out=str(out))
     names = {f.name for f in fields(TrainConfig)}
     over = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed, "device": device, "resume": resume,
             "init": init, "time_limit_s": time_limit,
             "max_steps": max_steps}
-    cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None and k in names})
     try:
+        cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None and k in names})
         path = run_train(cfg)
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, EOFError, pickle.UnpicklingError) as e:
         _fail(e)
+    except RuntimeError as e:  # torch.load of a file that is not a checkpoint
+        _fail(ValueError(f"{cfg.out if resume else init}: not a usable checkpoint ({' '.join(str(e).split())[:200]})"))
     typer.echo(f"checkpoint: {path}")
 
 
@@ -160,7 +240,9 @@ def fit(
     checkpoint: Path = typer.Option(None, help="regressor checkpoint (default: the shipped one)"),
     device: str = typer.Option("cpu"),
     viz: bool = typer.Option(False, "--viz", help="write overlay and side-view pictures (datasets; photos always get them)"),
-    limit: int = typer.Option(None, help="fit only the first N items"),
+    limit: int = typer.Option(None, help="fit only the first N items of the dataset (>= 1)"),
+    retry_failed: bool = typer.Option(True, "--retry-failed/--no-retry-failed",
+                                      help="on a rerun, fit the items that failed before again"),
     preset: str = typer.Option("anny", help="anny (tuned defaults) | paper (the supplement's exact settings)"),
     mesh_format: str = typer.Option("obj", help="photos: mesh files as obj | ply | glb (metres, Y up)"),
     height: float = typer.Option(None, help="photos: the person's true height in metres (fixes the scale)"),
@@ -183,8 +265,14 @@ def fit(
         _fail(ValueError(f"--mesh-format {mesh_format!r}: expected obj, ply or glb"))
     if height is not None and not 0.3 <= height <= 2.8:
         _fail(ValueError(f"--height {height}: expected a person's height in metres (0.3 to 2.8)"))
-    if batch < 1:
-        _fail(ValueError(f"--batch {batch}: expected >= 1"))
+    _check_range("--batch", batch, 1, 1024)
+    _check_range("--limit", limit, 1, None)
+    _check_range("--iters", iters, 1, 10000)
+    _check_range("--max-people", max_people, 1, 100)
+    _check_lr("--p-lr", p_lr)
+    _check_lr("--q-lr", q_lr)
+    _check_schedule(schedule)
+    device = _check_device(device)
     try:
         cfg = FitConfig.preset(preset, method=method, schedule=schedule, shape_loss=shape_loss)
     except ValueError as e:
@@ -208,7 +296,7 @@ def fit(
         net = reg.load(checkpoint, device=device) if checkpoint else reg.load_default(device=device)
         if is_dataset:
             summary = fit_dataset(inputs[0], out, cfg, regressor=net, batch_size=batch, device=device, viz=viz,
-                                  limit=limit)  # fmt: skip
+                                  limit=limit, retry_failed=retry_failed)  # fmt: skip
         else:
             from everybody.pipeline import fit_photos
 
@@ -218,18 +306,31 @@ def fit(
             summary = res["fit"]
     except (ValueError, OSError, MissingExtra) as e:
         _fail(e)
-    items = summary["items"]
-    failed = [i for i in items if i["status"] != "ok"]
-    typer.echo(f"{len(items) - len(failed)} fitted, {len(failed)} failed -> {out}")
-    for it in failed[:10]:
-        typer.echo(f"  failed {it['stem']}: {it.get('error', '')}")
+    except (RecursionError, OverflowError) as e:
+        _deep_error(e, inputs[0] / "annotations.json" if is_dataset else inputs[0])
+    bad = _report_fit(summary, out)
     if not is_dataset:
         typer.echo(res["table"])
         typer.echo(f"report: {res['report']}")
-    if items and not failed:
-        return
-    if items and len(failed) == len(items):
+    if bad:
         raise typer.Exit(1)
+
+
+def _report_fit(summary: dict, out: Path) -> int:
+    """Print the counts and the first failures; returns the number of items not "ok"."""
+    items = summary["items"]
+    failed = [i for i in items if i["status"] == "failed"]
+    odd = [i for i in items if i["status"] == "implausible"]
+    ok = len(items) - len(failed) - len(odd)
+    typer.echo(f"{ok} fitted, {len(odd)} implausible, {len(failed)} failed -> {out}")
+    for it in failed[:10]:
+        typer.echo(f"  failed {it['stem']}: {it.get('error', '')}")
+    for it in odd[:10]:
+        typer.echo(f"  implausible {it['stem']}: {it.get('error', '')}")
+    viz = [i for i in items if i.get("viz_error")]
+    for it in viz[:10]:
+        typer.echo(f"  no picture for {it['stem']}: {it['viz_error']}", err=True)
+    return len(failed) + len(odd)
 
 
 @app.command()
@@ -240,16 +341,30 @@ def label(
     shape_loss: bool = typer.Option(True, "--shape-loss/--no-shape-loss"),
     schedule: str = typer.Option("5P4Q"),
     device: str = typer.Option("cpu"),
+    retry_failed: bool = typer.Option(True, "--retry-failed/--no-retry-failed",
+                                      help="on a rerun, fit the items that failed before again"),
 ) -> None:
     """Make mesh labels for a 2D-only dataset with OMR (then: everybody train --data train,OUT/dataset)."""
     from everybody.fit.labels import label_pool
     from everybody.fit.run import FitConfig
 
+    _check_range("--batch", batch, 1, 1024)
+    _check_schedule(schedule)
+    device = _check_device(device)
+    if not (pool / "annotations.json").is_file():
+        _fail(FileNotFoundError(f"{pool}: not a dataset directory (no annotations.json)"))
     try:
-        summary = label_pool(pool, out, FitConfig(schedule=schedule, shape_loss=shape_loss), batch_size=batch, device=device)
+        summary = label_pool(pool, out, FitConfig(schedule=schedule, shape_loss=shape_loss), batch_size=batch,
+                             device=device, retry_failed=retry_failed)  # fmt: skip
     except (ValueError, OSError) as e:
         _fail(e)
+    except (RecursionError, OverflowError) as e:
+        _deep_error(e, pool / "annotations.json")
     typer.echo(f"{summary['labeled']} labelled, {len(summary['dropped'])} dropped -> {out / 'dataset'}")
+    for stem, why in list(summary.get("errors", {}).items())[:10]:
+        typer.echo(f"  dropped {stem}: {why}")
+    if summary["dropped"]:
+        raise typer.Exit(1)
 
 
 @app.command(name="eval")
@@ -261,15 +376,25 @@ def eval_cmd(
     device: str = typer.Option("cpu"),
 ) -> None:
     """Evaluate fits against ground truth: MPJPE, PA-MPJPE, PVE, PVE-T (+ per part), mIoU, FB/part F1."""
-    from everybody.evaluate import evaluate, format_table, write_per_item_csv
+    from everybody.evaluate import check_output_path, evaluate, format_table, write_per_item_csv
 
+    device = _check_device(device)
     try:
+        if per_item:  # before the work: never overwrite an input, never lose a finished evaluation
+            check_output_path(per_item, [gt, fits_dir])
         res = evaluate(fits_dir, gt, device=device, progress=not as_json)
+        if per_item:
+            write_per_item_csv(res, per_item)
     except (ValueError, OSError) as e:
         _fail(e)
-    if per_item:
-        write_per_item_csv(res, per_item)
+    except (RecursionError, OverflowError) as e:
+        _deep_error(e, f"{gt / 'annotations.json'} or {fits_dir}")
     typer.echo(json.dumps(res, indent=1) if as_json else format_table(res))
+    if res["failures"] or res["n"] == 0:
+        if not as_json:
+            for f in res["failures"][:10]:
+                typer.echo(f"  failure {f['stem']}: {f['reason']}", err=True)
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -287,6 +412,9 @@ def benchmark(
 
     if study not in ("methods", "iterations"):
         _fail(ValueError(f"--study {study!r}: expected 'methods' or 'iterations'"))
+    _check_range("--n", n, 1, 100_000)
+    _check_range("--batch", batch, 1, 1024)
+    device = _check_device(device)
     try:
         res = run_benchmark(split, n, seed, study=study, batch_size=batch, device=device, progress=not as_json)
     except (ValueError, OSError) as e:
@@ -302,6 +430,7 @@ def demo(
     """Small end-to-end run: obese and standard splits, all methods, tables and pictures."""
     from everybody.demo import run_demo
 
+    _check_range("--n", n, 1, 10_000)
     run_demo(out, n)
 
 

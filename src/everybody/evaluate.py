@@ -3,9 +3,14 @@
 Inputs follow ``docs/FORMAT.md``: ``FITS/fits/<stem>.npz`` (+ ``fits/summary.json``) and
 ``DATASET/annotations.json``, ``DATASET/gt/<stem>.npz``, ``DATASET/masks/<stem>.png``.
 
-* Evaluation items are the images of ``annotations.json`` that have a ``gt/<stem>.npz`` or a
-  ``masks/<stem>.png``. An item without a fit npz, with an unreadable fit, or marked failed in
-  the summary is a failure (listed with its reason, never dropped silently).
+* The dataset is read with the rules of ``everybody.data.Dataset`` (stems keep subfolders;
+  masks of mode L, P or 1; sizes checked against annotations.json; npz files by ``read_gt``),
+  item by item. Evaluation items are the images of ``annotations.json`` that have a
+  ``gt/<stem>.npz`` or a ``masks/<stem>.png``; every one is scored or listed as a failure with
+  its reason, never dropped silently. Failures: no fit npz, an unreadable fit, a fit marked
+  "failed" or "implausible" in the summary, an unreadable or out-of-range gt file (coordinates
+  beyond 1e3 m), a mask of the wrong size, and ``images`` entries that break the dataset rules
+  (duplicate stems or ids: every entry involved). ``n_gt`` counts them all.
 * 3D metrics (mm) need the gt npz; PVE / PVE-T need equal vertex counts (else NaN). Per-part
   PVE-T uses the ``vertex_parts`` of the gt's ``body_model`` (the fit's when that one does not
   load or match).
@@ -22,7 +27,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Sequence
@@ -34,7 +38,6 @@ import numpy as np
 import torch
 
 from everybody import metrics as M
-from everybody.body.parts import NUM_PARTS, SILHOUETTE_VALUE
 from everybody.data.errors import DataError, DataFileNotFound
 from everybody.io_utils import atomic_write_text
 
@@ -47,6 +50,7 @@ __all__ = [
     "format_table",
     "write_per_item_csv",
     "resolve_fits_dir",
+    "check_output_path",
 ]
 
 METRIC_KEYS: tuple[str, ...] = (
@@ -84,6 +88,9 @@ class EvalInputError(DataError):
 # ----------------------------------------------------------------------------- readers
 
 
+MAX_ABS_COORD_M = 1e3  # gt / fit coordinates beyond this many metres are rejected (per item)
+
+
 @dataclass
 class _Record:
     """One body of the FORMAT.md npz schema (fit or ground truth), float64 numpy arrays."""
@@ -96,113 +103,120 @@ class _Record:
     anthropometry: dict[str, float] | None
 
 
-def _npz_str(value: np.ndarray) -> str:
-    v = value.item() if value.shape == () else value
-    if isinstance(v, bytes):
-        return v.decode()
-    if isinstance(v, str):
-        return v
-    raise TypeError(type(v).__name__)
-
-
 def _read_record(path: Path) -> _Record:
-    """Read a gt/fit npz; raises EvalInputError naming the file and the field."""
-    try:
-        data = np.load(path, allow_pickle=False)
-    except Exception as e:  # zip/pickle/IO errors of a corrupt file
-        raise EvalInputError(path, None, f"cannot read npz ({e})") from None
-    with data:
-        def arr(key: str, shape: tuple[int | None, ...]) -> np.ndarray:
-            if key not in data:
-                raise EvalInputError(path, key, "missing field")
-            a = data[key]
-            ok = a.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, a.shape, strict=True))
-            if not ok or not np.issubdtype(a.dtype, np.number):
-                want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-                raise EvalInputError(path, key, f"expected a numeric {want} array, got {a.dtype} {a.shape}")
-            a = a.astype(np.float64)
-            if not np.isfinite(a).all():
-                raise EvalInputError(path, key, "contains NaN or inf")
-            return a
+    """Read a gt/fit npz with the dataset reader (``everybody.data.read_gt``) and range-check it;
+    raises DataError naming the file and the field."""
+    from everybody.data import read_gt
 
-        def text(key: str, required: bool) -> str | None:
-            if key not in data:
-                if required:
-                    raise EvalInputError(path, key, "missing field")
-                return None
-            try:
-                return _npz_str(data[key])
-            except (TypeError, ValueError):
-                raise EvalInputError(path, key, "expected a string") from None
-
-        rec = _Record(
-            joints3d=arr("joints3d", (17, 3)),
-            vertices=arr("vertices", (None, 3)),
-            rest_vertices=arr("rest_vertices", (None, 3)),
-            body_model=text("body_model", True) or "",
-            K=arr("K", (3, 3)),
-            anthropometry=None,
-        )
-        anth = text("anthropometry", False)
-    if anth is not None:
-        try:
-            d = json.loads(anth)
-        except json.JSONDecodeError:
-            raise EvalInputError(path, "anthropometry", "not valid JSON") from None
-        if not isinstance(d, dict):
-            raise EvalInputError(path, "anthropometry", "expected a JSON object")
-        rec.anthropometry = {k: float(d[k]) for k in M.ANTHROPOMETRY_KEYS if isinstance(d.get(k), int | float)}
+    d = read_gt(path)
+    for key in ("joints3d", "vertices", "rest_vertices"):
+        big = float(np.abs(d[key]).max(initial=0.0))
+        if not big < MAX_ABS_COORD_M:
+            raise EvalInputError(str(path), key, f"coordinates up to {big:.3g} m (expected |x| < {MAX_ABS_COORD_M:g} m)")
+    anth = d.get("anthropometry")
+    rec = _Record(
+        joints3d=d["joints3d"].astype(np.float64),
+        vertices=d["vertices"].astype(np.float64),
+        rest_vertices=d["rest_vertices"].astype(np.float64),
+        body_model=d["body_model"],
+        K=d["K"].astype(np.float64),
+        anthropometry=None,
+    )
+    if isinstance(anth, dict):
+        rec.anthropometry = {
+            k: float(anth[k]) for k in M.ANTHROPOMETRY_KEYS
+            if isinstance(anth.get(k), int | float) and not isinstance(anth.get(k), bool) and math.isfinite(anth[k])
+            and abs(anth[k]) < 1e4
+        }  # fmt: skip
     return rec
 
 
-def _read_mask(path: Path) -> tuple[np.ndarray, Literal["parts", "silhouette"]]:
-    """(H, W) uint8 label map and its kind: part labels 0..6 or a 0/255 silhouette."""
-    from PIL import Image
+class _EvalDataset:
+    """The evaluation view of a dataset directory, read with the dataset reader's rules
+    (``everybody.data.Dataset``: stems keep subfolders, masks of mode L / P / 1, sizes checked
+    against annotations.json), but item by item: an ``images`` entry that breaks a rule (bad
+    file name or size, duplicate stem or id, bad camera) is a failure of that item, not of the
+    whole evaluation. Keypoint annotations are not needed and not read."""
 
-    try:
-        with Image.open(path) as im:
-            if im.mode not in ("L", "P"):
-                raise EvalInputError(path, None, f"mask must be a one-channel 8-bit label map, got mode {im.mode}")
-            lab = np.asarray(im)
-    except (OSError, SyntaxError) as e:
-        raise EvalInputError(path, None, f"cannot read mask ({e})") from None
-    values = np.unique(lab)
-    if values.max(initial=0) <= NUM_PARTS:
-        return lab.astype(np.uint8), "parts"
-    if set(values.tolist()) <= {0, SILHOUETTE_VALUE}:
-        return lab.astype(np.uint8), "silhouette"
-    raise EvalInputError(
-        path, None, f"mask values must be part labels 0..{NUM_PARTS} or a 0/{SILHOUETTE_VALUE} silhouette, got {values.tolist()[:10]}"
-    )
+    def __init__(self, root: Path) -> None:
+        from everybody.data.dataset import (
+            ANNOTATIONS,
+            GT_DIR,
+            MASKS_DIR,
+            Dataset,
+            _check_stem,
+            _files_under,
+            _is_int,
+            _K_from_json,
+            _read_json,
+            _stem_of,
+        )  # fmt: skip
 
-
-def _read_images(gt_dir: Path) -> list[tuple[str, np.ndarray | None]]:
-    """(stem, camera K or None) for each image of ``annotations.json``, in file order."""
-    path = gt_dir / "annotations.json"
-    if not path.is_file():
-        raise DataFileNotFound(path, None, "dataset annotations not found")
-    try:
-        ann = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise EvalInputError(path, None, f"invalid JSON ({e})") from None
-    images = ann.get("images") if isinstance(ann, dict) else None
-    if not isinstance(images, list):
-        raise EvalInputError(path, "images", "expected a list")
-    out = []
-    for i, img in enumerate(images):
-        if not isinstance(img, dict) or not isinstance(img.get("file_name"), str):
-            raise EvalInputError(path, f"images[{i}].file_name", "expected a string")
-        k = None
-        cam = img.get("camera")
-        if isinstance(cam, dict) and "K" in cam:
+        self.root = root
+        label = str(root / ANNOTATIONS)
+        obj = _read_json(root / ANNOTATIONS, label)
+        images = obj.get("images") if isinstance(obj, dict) else None
+        if not isinstance(images, list):
+            raise EvalInputError(label, "images", "expected a list")
+        self.failures: list[dict[str, str]] = []
+        rows: list[tuple[int, str, int, int, np.ndarray | None]] = []
+        stem_rows: dict[str, list[int]] = defaultdict(list)
+        id_rows: dict[int, list[int]] = defaultdict(list)
+        for i, im in enumerate(images):
+            f = f"images[{i}]"
             try:
-                k = np.asarray(cam["K"], dtype=np.float64)
-            except (TypeError, ValueError):
-                raise EvalInputError(path, f"images[{i}].camera.K", "expected a 3x3 matrix") from None
-            if k.shape != (3, 3):
-                raise EvalInputError(path, f"images[{i}].camera.K", "expected a 3x3 matrix")
-        out.append((Path(img["file_name"]).stem, k))
-    return out
+                if not isinstance(im, dict):
+                    raise DataError(label, f, f"expected an object, got {type(im).__name__}")
+                fn = im.get("file_name")
+                _check_stem(fn, label, f"{f}.file_name")
+                stem = _stem_of(fn)
+                for key in ("width", "height"):
+                    v = im.get(key)
+                    if not _is_int(v) or not 0 < v <= 100_000:
+                        raise DataError(label, f"{f}.{key}", f"expected a positive integer <= 100000, got {v!r}")
+                k = _K_from_json(im["camera"], label, f"{f}.camera") if im.get("camera") is not None else None
+            except DataError as e:
+                name = im.get("file_name") if isinstance(im, dict) and isinstance(im.get("file_name"), str) else f
+                self.failures.append({"stem": str(name), "reason": str(e)})
+                continue
+            if _is_int(im.get("id")):
+                id_rows[im["id"]].append(i)
+            stem_rows[stem].append(i)
+            rows.append((i, stem, im["width"], im["height"], k))
+        bad: dict[int, str] = {}
+        for stem, where in stem_rows.items():
+            if len(where) > 1:
+                for i in where:
+                    bad[i] = f"{label}: images[{i}].file_name: stem {stem!r} is used by images{where}"
+        for iid, where in id_rows.items():
+            if len(where) > 1:
+                for i in where:
+                    bad.setdefault(i, f"{label}: images[{i}].id: duplicate image id {iid} (images{where})")
+        kept = []
+        for row in rows:
+            if row[0] in bad:
+                self.failures.append({"stem": row[1], "reason": bad[row[0]]})
+            else:
+                kept.append(row)
+        # a Dataset over the valid rows, so that masks and gt load with its methods and rules
+        ds = Dataset.__new__(Dataset)
+        ds.root = root
+        ds.annotations_path = root / ANNOTATIONS
+        ds.stems = [r[1] for r in kept]
+        ds.file_names = [images[r[0]]["file_name"] for r in kept]
+        ds.widths = np.array([r[2] for r in kept], np.int64)
+        ds.heights = np.array([r[3] for r in kept], np.int64)
+        masks, gts = _files_under(root / MASKS_DIR), _files_under(root / GT_DIR)
+        ds.has_mask = np.array([s + ".png" in masks for s in ds.stems], bool)
+        ds.has_gt = np.array([s + ".npz" in gts for s in ds.stems], bool)
+        self.ds = ds
+        self.K = [r[4] for r in kept]
+        self.rows = [r[0] for r in kept]
+
+
+def _read_mask(ds, i: int) -> tuple[np.ndarray, Literal["parts", "silhouette"]]:
+    """(H, W) uint8 label map and its kind, by the dataset reader (``Dataset.load_mask``)."""
+    return ds.load_mask(i)
 
 
 def resolve_fits_dir(fits_dir: str | Path) -> Path:
@@ -214,19 +228,33 @@ def resolve_fits_dir(fits_dir: str | Path) -> Path:
 
 
 def _read_summary(fits: Path) -> tuple[str | None, dict[str, dict[str, Any]]]:
-    path = fits / "summary.json"
-    if not path.is_file():
+    from everybody.data import read_fits
+
+    if not (fits / "summary.json").is_file():
         return None, {}
-    try:
-        s = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise EvalInputError(path, None, f"invalid JSON ({e})") from None
-    items = s.get("items", []) if isinstance(s, dict) else None
-    if not isinstance(items, list):
-        raise EvalInputError(path, "items", "expected a list")
-    by_stem = {str(it["stem"]): it for it in items if isinstance(it, dict) and "stem" in it}
-    method = s.get("method")
-    return (str(method) if method is not None else None), by_stem
+    res = read_fits(fits, check_files=False)
+    return res.method, {it["stem"]: it for it in res.items}
+
+
+def check_output_path(path: str | Path, inputs: Sequence[str | Path]) -> Path:
+    """Refuse an output file that is a directory, lies inside one of ``inputs`` (the dataset and
+    fit directories) or cannot be written; raises ValueError naming it. Call before the work."""
+    import os
+
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{p}: is a directory (expected a CSV file path)")
+    rp = p.resolve()
+    for d in inputs:
+        rd = Path(d).resolve()
+        if rp == rd or rd in rp.parents:
+            raise ValueError(f"{p}: lies inside the input directory {d}; write it elsewhere")
+    parent = rp.parent
+    if not parent.is_dir():
+        raise ValueError(f"{p}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise ValueError(f"{p}: not writable")
+    return p
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -255,6 +283,19 @@ class _State:
     n_fb_masks: int = 0
     anthropometry_seen: bool = False
     n_mismatch: int = 0
+
+    _COUNTERS = ("n_part_masks", "n_fb_masks", "anthropometry_seen", "n_mismatch")
+
+    def snapshot(self) -> tuple:
+        return (len(self.items), self.fb_conf.clone(), self.part_conf.clone(),
+                tuple(getattr(self, k) for k in self._COUNTERS))  # fmt: skip
+
+    def restore(self, saved: tuple) -> None:
+        n, fb, part, counters = saved
+        del self.items[n:]
+        self.fb_conf, self.part_conf = fb, part
+        for k, v in zip(self._COUNTERS, counters, strict=True):
+            setattr(self, k, v)
 
     def warn(self, msg: str) -> None:
         if msg not in self.warnings:
@@ -439,17 +480,14 @@ def evaluate(
     fits = resolve_fits_dir(fits_dir)
     method, summary = _read_summary(fits)
     dev = torch.device(device)
-
-    todo = []
-    for stem, ann_k in _read_images(gt_dir):
-        gt_path = gt_dir / "gt" / f"{stem}.npz"
-        mask_path = gt_dir / "masks" / f"{stem}.png"
-        if gt_path.is_file() or mask_path.is_file():
-            todo.append((stem, ann_k, gt_path if gt_path.is_file() else None, mask_path if mask_path.is_file() else None))
-    if not todo:
+    view = _EvalDataset(gt_dir)
+    ds = view.ds
+    todo = [i for i in range(len(ds.stems)) if ds.has_gt[i] or ds.has_mask[i]]
+    if not todo and not view.failures:
         raise DataFileNotFound(gt_dir, None, "no gt/<stem>.npz or masks/<stem>.png for any image of annotations.json")
 
     state = _State()
+    state.failures.extend(view.failures)
     if not summary:
         state.warn(f"{fits / 'summary.json'}: missing or empty; failures come from missing fit files only")
     models = _Models(dev, state)
@@ -463,10 +501,14 @@ def evaluate(
             bar = None
     for start in range(0, len(todo), batch_size):
         batch: list[_Item] = []
-        for stem, ann_k, gt_path, mask_path in todo[start : start + batch_size]:
+        for i in todo[start : start + batch_size]:
+            stem = ds.stems[i]
             entry = summary.get(stem)
             if entry is not None and entry.get("status") == "failed":
                 state.failures.append({"stem": stem, "reason": f"fit failed: {entry.get('error', 'no error given')}"})
+                continue
+            if entry is not None and entry.get("status") == "implausible":
+                state.failures.append({"stem": stem, "reason": entry.get("error") or "implausible fit"})
                 continue
             fit_path = fits / f"{stem}.npz"
             if not fit_path.is_file():
@@ -474,15 +516,30 @@ def evaluate(
                 continue
             try:
                 fit = _read_record(fit_path)
-            except EvalInputError as e:
+                gt = _read_record(ds.gt_path(i)) if ds.has_gt[i] else None
+                mask, kind = _read_mask(ds, i) if ds.has_mask[i] else (None, None)
+            except DataError as e:
                 state.failures.append({"stem": stem, "reason": str(e)})
                 continue
-            gt = _read_record(gt_path) if gt_path else None
-            mask, kind = _read_mask(mask_path) if mask_path else (None, None)
-            batch.append(_Item(stem, gt, fit, mask, kind, ann_k))
+            batch.append(_Item(stem, gt, fit, mask, kind, view.K[i]))
         if batch:
-            with torch.no_grad():
-                _eval_batch(batch, state, models, dev, camera)
+            saved = state.snapshot()
+            try:
+                with torch.no_grad():
+                    _eval_batch(batch, state, models, dev, camera)
+            except Exception as e:  # noqa: BLE001 - score the items one by one to isolate the bad one
+                state.restore(saved)
+                if len(batch) == 1:
+                    state.failures.append({"stem": batch[0].stem, "reason": f"{type(e).__name__}: {e}"})
+                else:
+                    for it in batch:
+                        saved = state.snapshot()
+                        try:
+                            with torch.no_grad():
+                                _eval_batch([it], state, models, dev, camera)
+                        except Exception as e1:  # noqa: BLE001
+                            state.restore(saved)
+                            state.failures.append({"stem": it.stem, "reason": f"{type(e1).__name__}: {e1}"})
         if bar is not None:
             bar.update(min(batch_size, len(todo) - start))
     if bar is not None:
@@ -503,7 +560,7 @@ def evaluate(
     items = [{"stem": it["stem"], **{k: _none_if_nan(it.get(k, math.nan)) for k in keys}} for it in state.items]
     return {
         "n": len(items),
-        "n_gt": len(todo),
+        "n_gt": len(todo) + len(view.failures),
         "failures": state.failures,
         "mean": mean,
         "median": median,

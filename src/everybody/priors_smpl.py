@@ -39,6 +39,8 @@ __all__ = [
     "VPoserEncoder",
     "VPoserPrior",
     "load_vposer_state_dict",
+    "SafeUnpickler",
+    "safe_load_npz",
 ]
 
 VPOSER_LATENT_DIM = 32
@@ -64,11 +66,14 @@ class _Stub:
 
 
 _SAFE_BUILTINS = {"dict", "list", "set", "frozenset", "tuple", "int", "float", "complex", "bool", "str",
-                  "bytes", "bytearray", "slice", "range"}  # fmt: skip
+                  "bytes", "bytearray", "slice", "range", "object"}  # fmt: skip
+_SPARSE = {"csc_matrix", "csr_matrix", "coo_matrix", "bsr_matrix", "dia_matrix", "lil_matrix", "dok_matrix",
+           "csc_array", "csr_array", "coo_array"}  # fmt: skip
 
 
 def _allowed_global(module: str, name: str) -> bool:
-    if module == "builtins":
+    """The allow-list: containers, numbers, numpy arrays / dtypes, torch tensors / storages."""
+    if module in ("builtins", "__builtin__"):
         return name in _SAFE_BUILTINS
     if module in ("collections",):
         return name in ("OrderedDict", "defaultdict")
@@ -93,15 +98,60 @@ def _allowed_global(module: str, name: str) -> bool:
     return False
 
 
-class _TolerantUnpickler(pickle.Unpickler):
-    """Unpickler that builds tensors/arrays/containers and replaces every other class by ``_Stub``."""
+class SafeUnpickler(pickle.Unpickler):
+    """The allow-list unpickler of every user file (SMPL models, GMM and VPoser priors).
+
+    Builds containers, numbers, strings, numpy arrays, torch tensors and scipy sparse matrices;
+    every other global (``os.system``, ``subprocess.Popen``, any class) is replaced by an inert
+    ``_Stub`` subclass and never imported, so a crafted file cannot run code. ``stand_ins``
+    maps module prefixes (e.g. ``"chumpy"``) to classes used instead of the pickled ones.
+    """
+
+    stand_ins: dict[str, type] = {}
 
     def find_class(self, module: str, name: str) -> Any:
         if module.startswith("numpy.core") and int(np.__version__.split(".")[0]) >= 2:
             module = "numpy._core" + module[len("numpy.core") :]
+        for prefix, cls in self.stand_ins.items():
+            if module == prefix or module.startswith(prefix + "."):
+                return cls
+        if module.startswith("scipy.sparse") and name in _SPARSE:
+            import scipy.sparse
+
+            return getattr(scipy.sparse, name)
         if _allowed_global(module, name):
             return super().find_class(module, name)
         return type(name, (_Stub,), {"__module__": f"stub.{module}"})
+
+
+_TolerantUnpickler = SafeUnpickler  # the name the GMM / VPoser loaders used
+
+
+def safe_load_npz(path: str | Path) -> dict[str, Any]:
+    """The arrays of an ``.npz`` without ``allow_pickle``; object arrays (e.g. a sparse matrix
+    saved by numpy) are rebuilt with ``SafeUnpickler`` instead of ``pickle``."""
+    import zipfile
+
+    out: dict[str, Any] = {}
+    with zipfile.ZipFile(path) as zf:
+        for member in zf.namelist():
+            if not member.endswith(".npy"):
+                continue
+            with zf.open(member) as fh:
+                version = np.lib.format.read_magic(fh)
+                shape, fortran, dtype = np.lib.format._read_array_header(fh, version)
+                if dtype.hasobject:
+                    arr = SafeUnpickler(fh, encoding="latin1").load()
+                    arr = np.asarray(arr) if not isinstance(arr, np.ndarray) else arr
+                else:
+                    count = int(np.prod(shape)) if shape else 1
+                    data = fh.read(count * dtype.itemsize)
+                    if len(data) != count * dtype.itemsize:
+                        raise ValueError(f"{member}: truncated array data")
+                    arr = np.frombuffer(data, dtype=dtype, count=count)
+                    arr = arr.reshape(shape, order="F" if fortran else "C").copy()
+            out[member[: -len(".npy")]] = arr
+    return out
 
 
 class _TolerantPickleModule:
@@ -187,8 +237,7 @@ class GMMPosePrior(nn.Module):
             raise FileNotFoundError(f"{path}: GMM prior file not found")
         try:
             if path.suffix == ".npz":
-                with np.load(path) as z:
-                    raw: Any = {k: z[k] for k in z.files}
+                raw: Any = safe_load_npz(path)
             else:
                 with open(path, "rb") as fh:
                     raw = _TolerantUnpickler(fh, encoding="latin1").load()

@@ -139,7 +139,8 @@ class AnnyBody(BodyModel):
         self.register_buffer("face_parts", face_parts_from_vertices(self.faces, vparts))
         self.register_buffer("upright", torch.tensor(UPRIGHT_ORIENT, dtype=torch.float32))
         self.register_buffer("coco_regressor", self._coco_weights(raw))
-        offsets = fitted_surface_offsets(topology, self.local_changes) if "collapse" in topology else None
+        nv = raw.template_vertices.shape[0]
+        offsets = fitted_surface_offsets(topology, self.local_changes, num_vertices=nv) if "collapse" in topology else None
         self.register_buffer("surface_offsets", offsets)
 
     # -- construction helpers -------------------------------------------------------------
@@ -155,7 +156,7 @@ class AnnyBody(BodyModel):
             else:
                 w = kp.regression_weights.float()
             return w[:17].contiguous()
-        return fitted_coco_regressor(self.topology, self.local_changes)
+        return fitted_coco_regressor(self.topology, self.local_changes, num_vertices=raw.template_vertices.shape[0])
 
     # -- public API -----------------------------------------------------------------------
     @property
@@ -277,16 +278,76 @@ def face_parts_from_vertices(faces: torch.Tensor, vertex_parts: torch.Tensor) ->
     return torch.mode(vertex_parts[faces], dim=1).values
 
 
-def fitted_coco_regressor(topology: str, local_changes: tuple[str, ...] = (), n_samples: int = 192) -> torch.Tensor:
+class CacheWarning(UserWarning):
+    """A cache file was unreadable or failed validation and is being rebuilt."""
+
+
+def load_cache_array(path: Path, check) -> np.ndarray | None:
+    """A cached ``.npy`` array, or None when absent; a file that cannot be read without pickle or
+    that ``check`` (array -> None or the problem) rejects is deleted with a ``CacheWarning``
+    naming it, so the caller rebuilds it."""
+    import warnings
+
+    if not path.exists():
+        return None
+    try:
+        arr = np.load(path, allow_pickle=False)
+        problem = check(arr) if isinstance(arr, np.ndarray) else f"not an array ({type(arr).__name__})"
+    except Exception as e:  # noqa: BLE001 - truncated, foreign or pickled content
+        problem = f"{type(e).__name__}: {' '.join(str(e).split())[:200]}"
+    if problem is None:
+        return arr
+    warnings.warn(f"{path}: corrupt cache file ({problem}); rebuilding it", CacheWarning, stacklevel=3)
+    path.unlink(missing_ok=True)
+    return None
+
+
+def _check_float(arr: np.ndarray, ndim: int, first: int | None, size: int | None, limit: float) -> str | None:
+    if arr.dtype.kind != "f":
+        return f"dtype {arr.dtype}, expected float"
+    if arr.ndim != ndim or (first is not None and arr.shape[0] != first) or (size is not None and arr.shape[-1] != size):
+        return f"shape {arr.shape}"
+    if not np.isfinite(arr).all():
+        return "NaN or inf values"
+    if arr.size and float(np.abs(arr).max()) > limit:
+        return f"values up to {float(np.abs(arr).max()):.3g} (expected <= {limit:g})"
+    return None
+
+
+def _check_regressor(arr: np.ndarray, num_vertices: int | None) -> str | None:
+    bad = _check_float(arr, 2, 17, num_vertices, 100.0)
+    if bad is None and not np.allclose(arr.sum(1), 1.0, atol=0.05):
+        return "rows do not sum to one"
+    return bad
+
+
+def _save_cache(path: Path, arr: np.ndarray) -> None:
+    import tempfile
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npy", dir=path.parent)
+    os.close(fd)
+    try:
+        np.save(tmp, arr)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def fitted_coco_regressor(topology: str, local_changes: tuple[str, ...] = (), n_samples: int = 192,
+                          num_vertices: int | None = None) -> torch.Tensor:  # fmt: skip
     """(17, N) COCO-17 regressor for a topology Anny has none for, fitted to the full mesh's.
 
     Bodies with random phenotypes and poses are generated on both topologies; for each
     keypoint, weights over its 32 nearest coarse vertices (summing to one) are solved by
-    least squares against the full mesh's COCO keypoints. Cached in ``cache_dir()``.
+    least squares against the full mesh's COCO keypoints. Cached in ``cache_dir()`` (validated
+    on load: (17, ``num_vertices``) finite rows summing to one, else rebuilt with a warning).
     """
     path = cache_dir() / f"coco_regressor_{anny_version()}_{topology}.npy"
-    if path.exists():
-        return torch.from_numpy(np.load(path))
+    cached = load_cache_array(path, lambda a: _check_regressor(a, num_vertices))
+    if cached is not None:
+        return torch.from_numpy(cached.astype(np.float32))
     full = AnnyBody(FULL_TOPOLOGY, local_changes)
     coarse_raw = _raw_anny(topology, tuple(local_changes))
     g = torch.Generator().manual_seed(0)
@@ -310,9 +371,7 @@ def fitted_coco_regressor(topology: str, local_changes: tuple[str, ...] = (), n_
         sol = torch.linalg.lstsq(a_aug, y_aug[:, None]).solution[:, 0]
         weights[k, nn_idx] = sol
     w = weights.float()
-    tmp = path.with_suffix(".tmp.npy")
-    np.save(tmp, w.numpy())
-    os.replace(tmp, path)
+    _save_cache(path, w.numpy())
     return w
 
 
@@ -322,16 +381,19 @@ def _raw_rest_vertices(raw: torch.nn.Module, pheno: torch.Tensor, local: torch.T
     return raw.get_rest_vertices(raw._get_phenotype_blendshape_coefficients(p, lc, fa))
 
 
-def fitted_surface_offsets(topology: str, local_changes: tuple[str, ...] = (), n_samples: int = 16) -> torch.Tensor:
+def fitted_surface_offsets(topology: str, local_changes: tuple[str, ...] = (), n_samples: int = 16,
+                           num_vertices: int | None = None) -> torch.Tensor:  # fmt: skip
     """(N,) metres along the vertex normals that put a decimated topology on the full surface.
 
     ``everybody.body.surface.fit_normal_offsets`` in the rest pose of ``n_samples`` random
     phenotypes (local blendshapes at 0), averaged. Without it the decimated mesh's
-    silhouettes are about 1.5 % smaller than the full mesh's. Cached in ``cache_dir()``.
+    silhouettes are about 1.5 % smaller than the full mesh's. Cached in ``cache_dir()`` (validated
+    on load: (``num_vertices``,) finite offsets below 0.1 m, else rebuilt with a warning).
     """
     path = cache_dir() / f"surface_offsets_{anny_version()}_{topology}.npy"
-    if path.exists():
-        return torch.from_numpy(np.load(path))
+    cached = load_cache_array(path, lambda a: _check_float(a, 1, None, num_vertices, 0.1))
+    if cached is not None:
+        return torch.from_numpy(cached.astype(np.float32))
     full = AnnyBody(FULL_TOPOLOGY, local_changes)
     coarse_raw = _raw_anny(topology, tuple(local_changes))
     faces = coarse_raw.faces.detach().long()
@@ -342,7 +404,5 @@ def fitted_surface_offsets(topology: str, local_changes: tuple[str, ...] = (), n
         rest_full = full.rest_vertices(shape)
         rest_coarse = _raw_rest_vertices(coarse_raw, shape[:, : len(PHENOTYPES)], None)
         offsets = torch.stack([fit_normal_offsets(rest_coarse[i], faces, rest_full[i]) for i in range(n_samples)]).mean(0)
-    tmp = path.with_suffix(".tmp.npy")
-    np.save(tmp, offsets.float().numpy())
-    os.replace(tmp, path)
+    _save_cache(path, offsets.float().numpy())
     return offsets.float()

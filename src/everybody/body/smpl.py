@@ -34,6 +34,7 @@ rule (exact in the rest pose: joint rows are J_regressor rows).
 from __future__ import annotations
 
 import pickle
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -199,21 +200,15 @@ class _ChumpyStandIn:
         return None
 
 
-class _SMPLUnpickler(pickle.Unpickler):
-    """Unpickler mapping ``chumpy.*`` classes to an inert stand-in (chumpy is not needed) and old
-    ``scipy.sparse.<fmt>`` / ``numpy.core`` module paths to their current homes."""
+def _smpl_unpickler(fh, **kw) -> pickle.Unpickler:
+    """The shared allow-list unpickler (``everybody.priors_smpl.SafeUnpickler``) with ``chumpy.*``
+    mapped to an inert stand-in (chumpy is not needed); nothing a file names is ever executed."""
+    from everybody.priors_smpl import SafeUnpickler
 
-    def find_class(self, module: str, name: str) -> Any:
-        if module == "chumpy" or module.startswith("chumpy."):
-            return _ChumpyStandIn
-        if module.startswith("scipy.sparse"):
-            import scipy.sparse
+    class _SMPLUnpickler(SafeUnpickler):
+        stand_ins = {"chumpy": _ChumpyStandIn}
 
-            if hasattr(scipy.sparse, name):
-                return getattr(scipy.sparse, name)
-        if module.startswith("numpy.core") and int(np.__version__.split(".")[0]) >= 2:
-            module = "numpy._core" + module[len("numpy.core") :]
-        return super().find_class(module, name)
+    return _SMPLUnpickler(fh, **kw)
 
 
 def _to_numpy(value: Any) -> Any:
@@ -258,12 +253,14 @@ def read_smpl_file(path: str | Path) -> dict[str, np.ndarray]:
         raise FileNotFoundError(f"{path}: SMPL model file not found")
     try:
         if path.suffix == ".npz":
-            with np.load(path, allow_pickle=True) as z:
-                raw: dict[str, Any] = {k: z[k] for k in z.files}
+            from everybody.priors_smpl import safe_load_npz
+
+            raw: dict[str, Any] = safe_load_npz(path)  # object arrays via the allow-list unpickler
         else:
             with open(path, "rb") as fh:
-                raw = _SMPLUnpickler(fh, encoding="latin1").load()
-    except (OSError, pickle.UnpicklingError, EOFError, ValueError, AttributeError, ImportError) as exc:
+                raw = _smpl_unpickler(fh, encoding="latin1").load()
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError, AttributeError, ImportError, KeyError,
+            TypeError, zipfile.BadZipFile) as exc:  # fmt: skip
         raise SMPLFileError(f"{path}: cannot read SMPL model file ({type(exc).__name__}: {exc})") from exc
     if not isinstance(raw, dict):
         raise SMPLFileError(f"{path}: expected a dict of SMPL arrays, got {type(raw).__name__}")
@@ -342,7 +339,7 @@ def _read_coco_regressor(path: str | Path, num_vertices: int) -> np.ndarray:
         raise FileNotFoundError(f"{path}: COCO regressor file not found")
     try:
         if path.suffix == ".npz":
-            with np.load(path) as z:
+            with np.load(path, allow_pickle=False) as z:
                 if "coco_regressor" in z.files:
                     key = "coco_regressor"
                 elif len(z.files) == 1:
@@ -353,7 +350,7 @@ def _read_coco_regressor(path: str | Path, num_vertices: int) -> np.ndarray:
                     )
                 arr = np.asarray(z[key], dtype=np.float64)
         else:
-            arr = np.asarray(np.load(path), dtype=np.float64)
+            arr = np.asarray(np.load(path, allow_pickle=False), dtype=np.float64)
     except (OSError, ValueError) as exc:
         raise SMPLFileError(f"{path}: cannot read COCO regressor ({exc})") from exc
     if arr.shape != (len(COCO17_NAMES), num_vertices):

@@ -1,8 +1,12 @@
 """Fit directories (FORMAT.md): ``<dir>/fits/<stem>.npz`` (ground-truth schema) + ``<dir>/fits/summary.json``.
 
-``summary.json`` = ``{"method": str, "settings": {...}, "items": [{"stem", "status": "ok" | "failed",
-"error" (failed only), "seconds", "losses": {...}}]}``. ``FitWriter`` rewrites it atomically after
-every ``flush_every`` results and resumes from an existing one; ``read_fits`` reads and checks it.
+``summary.json`` = ``{"method": str, "settings": {...}, "items": [{"stem", "status": "ok" | "failed"
+| "implausible", "error" (failed / implausible only), "seconds", "losses": {...}}]}``, plus the
+extensions ``dataset`` (the fitted dataset's resolved path) and per item ``fingerprint`` (a hash of
+the item's inputs and the settings; see ``everybody.fit.run``). ``FitWriter`` rewrites it
+atomically after every ``flush_every`` results, resumes from an existing one and holds an advisory
+lock (``fits/.lock``) so that a second writer of the same directory is refused; ``read_fits``
+reads and checks it.
 """
 
 from __future__ import annotations
@@ -23,7 +27,8 @@ __all__ = ["FitWriter", "FitResults", "read_fits", "FITS_DIR", "SUMMARY"]
 
 FITS_DIR = "fits"
 SUMMARY = "summary.json"
-STATUSES = ("ok", "failed")
+STATUSES = ("ok", "failed", "implausible")
+LOCK = ".lock"
 
 
 def _json_ready(value: Any, file: str, field_name: str) -> Any:
@@ -66,6 +71,10 @@ class FitWriter:
     npz is missing are dropped so the item is redone. A different ``method`` raises DataError, as
     do different ``settings`` unless ``strict_settings=False`` (then the new settings are kept).
     Writing a stem again replaces its entry.
+
+    ``dataset`` (optional) names the fitted dataset: a directory whose summary records another
+    dataset raises DataError. While open, the writer holds an exclusive ``fcntl.flock`` on
+    ``fits/.lock``; another open writer of the directory (any process) raises DataError.
     """
 
     def __init__(
@@ -76,6 +85,7 @@ class FitWriter:
         flush_every: int = 1,
         strict_settings: bool = True,
         min_interval_s: float = 0.0,
+        dataset: str | None = None,
     ) -> None:
         if not isinstance(method, str) or not method:
             raise ValueError(f"method: expected a non-empty string, got {method!r}")
@@ -93,9 +103,51 @@ class FitWriter:
         self._items: dict[str, dict[str, Any]] = {}
         self._pending = 0
         self.closed = False
+        self.dataset = dataset
+        self._lock = None
         self.dir.mkdir(parents=True, exist_ok=True)
+        self._resume(method, strict_settings)  # refuse another method / dataset before the lock says "busy"
+        self._acquire_lock()
+        try:
+            self._items.clear()
+            self._resume(method, strict_settings)  # again, under the lock
+        except BaseException:
+            self._release_lock()
+            raise
+
+    def _acquire_lock(self) -> None:
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no advisory lock
+            return
+        fh = open(self.dir / LOCK, "a+")  # noqa: SIM115 - held until close()
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.close()
+            raise DataError(
+                str(self.dir / LOCK), None,
+                "another process (or writer) is writing this fit directory; wait for it or use another --out",
+            ) from None
+        self._lock = fh
+
+    def _release_lock(self) -> None:
+        if self._lock is not None:
+            self._lock.close()  # closing the file releases the flock
+            self._lock = None
+
+    def _resume(self, method: str, strict_settings: bool) -> None:
         if self.summary_path.exists():
             old = read_fits(self.out_dir, check_files=False)
+            old_ds = old.extra.get("dataset")
+            if self.dataset is not None and isinstance(old_ds, str) and old_ds != self.dataset:
+                raise DataError(
+                    self._label, "dataset",
+                    f"directory holds fits of the dataset {old_ds}, not {self.dataset}; "
+                    "use another --out (or delete its fits/)",
+                )
+            if self.dataset is None and isinstance(old_ds, str):
+                self.dataset = old_ds
             if old.method != method:
                 raise DataError(
                     self._label, "method", f"directory holds fits of {old.method!r}, not {method!r}"
@@ -108,7 +160,7 @@ class FitWriter:
                     "(use another directory or strict_settings=False)",
                 )
             for it in old.items:
-                if it["status"] == "ok" and not (self.dir / f"{it['stem']}.npz").is_file():
+                if it["status"] != "failed" and not (self.dir / f"{it['stem']}.npz").is_file():
                     continue
                 self._items[it["stem"]] = dict(it)
 
@@ -122,8 +174,13 @@ class FitWriter:
         return len(self._items)
 
     def done_stems(self, include_failed: bool = True) -> set[str]:
-        """Stems with a recorded result ("ok", and "failed" unless include_failed=False)."""
-        return {s for s, it in self._items.items() if include_failed or it["status"] == "ok"}
+        """Stems with a recorded result ("ok" / "implausible", and "failed" unless include_failed=False)."""
+        return {s for s, it in self._items.items() if include_failed or it["status"] != "failed"}
+
+    def entry(self, stem: str) -> dict[str, Any] | None:
+        """The recorded summary entry of a stem (a copy), or None."""
+        it = self._items.get(stem)
+        return None if it is None else dict(it)
 
     def npz_path(self, stem: str) -> Path:
         return self.dir / f"{stem}.npz"
@@ -142,34 +199,52 @@ class FitWriter:
         seconds: float,
         losses: Mapping[str, Any] | None = None,
         extra: Mapping[str, Any] | None = None,
+        fingerprint: str | None = None,
+        implausible: str | None = None,
     ) -> Path:
-        """Save one successful fit (arrays numpy or torch, metres, camera frame; see ``write_gt``)."""
+        """Save one fit (arrays numpy or torch, metres, camera frame; see ``write_gt``). With
+        ``implausible`` (the reason) the npz is written but the entry's status is "implausible"."""
         self._check_open()
         _check_stem(stem, self._label, "stem")
         path = self.npz_path(stem)
         arrays = gt_arrays(
             joints3d, vertices, rest_vertices, body_model, params, K, anthropometry, extra, file=str(path)
         )
-        entry = {
+        entry: dict[str, Any] = {
             "stem": stem,
             "status": "ok",
             "seconds": float(seconds),
             "losses": _clean_losses(losses, self._label, stem),
         }
+        if implausible:
+            entry["status"] = "implausible"
+            entry["error"] = " ".join(str(implausible).split())
+        if fingerprint is not None:
+            entry["fingerprint"] = str(fingerprint)
         save_npz_atomic(path, arrays)
         self._record(entry)
         return path
 
-    def fail(self, stem: str, error: str | BaseException, seconds: float = 0.0) -> None:
+    def fail(
+        self, stem: str, error: str | BaseException, seconds: float = 0.0, fingerprint: str | None = None
+    ) -> None:
         """Record a failed item with a one-line error (an exception becomes "Type: message")."""
         self._check_open()
         _check_stem(stem, self._label, "stem")
         msg = f"{type(error).__name__}: {error}" if isinstance(error, BaseException) else str(error)
         msg = " ".join(msg.split()) or "unknown error"
         self.npz_path(stem).unlink(missing_ok=True)
-        self._record(
-            {"stem": stem, "status": "failed", "error": msg, "seconds": float(seconds), "losses": {}}
-        )
+        entry: dict[str, Any] = {"stem": stem, "status": "failed", "error": msg, "seconds": float(seconds), "losses": {}}
+        if fingerprint is not None:
+            entry["fingerprint"] = str(fingerprint)
+        self._record(entry)
+
+    def note(self, stem: str, **fields: Any) -> None:
+        """Add JSON fields to a recorded entry (e.g. ``viz_error``); written with the next flush."""
+        self._check_open()
+        if stem in self._items:
+            self._items[stem].update(_json_ready(fields, self._label, f"items[{stem!r}]"))
+            self._pending += 1
 
     def _check_open(self) -> None:
         if self.closed:
@@ -184,7 +259,11 @@ class FitWriter:
             self.flush()
 
     def to_json(self) -> dict[str, Any]:
-        return {"method": self.method, "settings": self.settings, "items": list(self._items.values())}
+        out: dict[str, Any] = {"method": self.method, "settings": self.settings}
+        if self.dataset is not None:
+            out["dataset"] = self.dataset
+        out["items"] = list(self._items.values())
+        return out
 
     def flush(self) -> None:
         """Rewrite summary.json atomically."""
@@ -194,8 +273,11 @@ class FitWriter:
 
     def close(self) -> None:
         if not self.closed:
-            self.flush()
-            self.closed = True
+            try:
+                self.flush()
+            finally:
+                self.closed = True
+                self._release_lock()
 
 
 @dataclass
@@ -206,6 +288,7 @@ class FitResults:
     method: str
     settings: dict[str, Any]
     items: list[dict[str, Any]] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)  # top-level keys beyond method/settings/items
 
     def __len__(self) -> int:
         return len(self.items)
@@ -222,6 +305,11 @@ class FitResults:
     def failed(self) -> dict[str, str]:
         """stem -> error message of failed items."""
         return {it["stem"]: it.get("error", "") for it in self.items if it["status"] == "failed"}
+
+    @property
+    def implausible(self) -> dict[str, str]:
+        """stem -> reason of items whose fit failed a plausibility check (npz written, not "ok")."""
+        return {it["stem"]: it.get("error", "") for it in self.items if it["status"] == "implausible"}
 
     def status(self, stem: str) -> str | None:
         for it in self.items:
@@ -244,8 +332,8 @@ class FitResults:
 def read_fits(path: str | os.PathLike[str], check_files: bool = True) -> FitResults:
     """Read a fit directory (the directory holding ``fits/`` or the ``fits/`` folder itself).
 
-    Validates summary.json (``method`` str, ``items[].stem`` unique str, ``items[].status`` "ok" or
-    "failed"); with check_files, every "ok" item's npz must exist.
+    Validates summary.json (``method`` str, ``items[].stem`` unique str, ``items[].status`` "ok",
+    "failed" or "implausible"); with check_files, every "ok" item's npz must exist.
     """
     d = _fits_dir(Path(path))
     spath = d / SUMMARY
@@ -280,10 +368,11 @@ def read_fits(path: str | os.PathLike[str], check_files: bool = True) -> FitResu
             raise DataError(label, f"{f}.stem", f"duplicate stem {stem!r}")
         seen.add(stem)
         if it["status"] not in STATUSES:
-            raise DataError(label, f"{f}.status", f"expected 'ok' or 'failed', got {it['status']!r}")
+            raise DataError(label, f"{f}.status", f"expected 'ok' or 'failed' or 'implausible', got {it['status']!r}")
         if check_files and it["status"] == "ok" and not (d / f"{stem}.npz").is_file():
             raise DataFileNotFound(
                 str(d / f"{stem}.npz"), None, f"{SUMMARY} {f} has status ok but the npz is missing"
             )
         items.append(it)
-    return FitResults(dir=d, method=obj["method"], settings=settings, items=items)
+    extra = {k: v for k, v in obj.items() if k not in ("method", "settings", "items")}
+    return FitResults(dir=d, method=obj["method"], settings=settings, items=items, extra=extra)
