@@ -82,7 +82,8 @@ def coco_category() -> dict[str, Any]:
 
 
 def _is_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
+    """A JSON integer that fits int64 (ids, sizes); bools are not integers here."""
+    return isinstance(x, int) and not isinstance(x, bool) and -(2**63) <= x < 2**63
 
 
 def _is_number(x: Any) -> bool:
@@ -290,6 +291,8 @@ def _read_json(path: Path, label: str) -> Any:
             return json.load(f)
     except json.JSONDecodeError as e:
         raise DataError(label, None, f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    except RecursionError:
+        raise DataError(label, None, "JSON nested too deeply") from None
     except UnicodeDecodeError as e:
         raise DataError(label, None, f"not UTF-8 text ({e.reason})") from None
 

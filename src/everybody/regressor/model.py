@@ -84,6 +84,10 @@ class RegressorConfig:
         if len(self.channels) != len(self.blocks) + 1:
             raise ValueError(f"RegressorConfig.channels: expected {len(self.blocks) + 1} widths (stem + one per stage), got {self.channels}")
         down = self.stem_stride * 2 ** len(self.blocks)
+        if not 16 <= self.crop_size <= 1024:  # a corrupt checkpoint must not allocate terabytes
+            raise ValueError(f"RegressorConfig.crop_size: expected 16..1024 pixels, got {self.crop_size}")
+        if self.n_iter > 100 or any(not 1 <= c <= 4096 for c in self.channels):
+            raise ValueError(f"RegressorConfig: n_iter {self.n_iter} or channels {self.channels} out of range")
         if self.crop_size % down:
             raise ValueError(f"RegressorConfig.crop_size: {self.crop_size} is not a multiple of {down}")
         if self.n_iter < 1:

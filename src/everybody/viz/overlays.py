@@ -222,8 +222,12 @@ def outline_labels(image: np.ndarray, mask: np.ndarray, color=(255, 255, 255), w
     return out.clip(0, 255).round().astype(np.uint8)
 
 
+MAX_PICTURE_SIDE = 2048  # px: larger images are downscaled for the --viz pictures
+
+
 def save_fit_pictures(ds, stems, out, targets, theta, full_model, out_dir: str | Path) -> None:
-    """For each fitted item: [input + keypoints | fitted part masks | side view] as one PNG."""
+    """For each fitted item: [input + keypoints | fitted part masks | side view] as one PNG
+    (downscaled to ``MAX_PICTURE_SIDE`` on the longer side)."""
     from everybody import render
     from everybody.io_utils import save_png_atomic
 
@@ -237,8 +241,15 @@ def save_fit_pictures(ds, stems, out, targets, theta, full_model, out_dir: str |
         item = ds.item(i)
         h, w = item.height, item.width
         image = ds.load_image(i) if item.has_image else np.full((h, w, 3), 40, np.uint8)
-        left = draw_keypoints(image, item.keypoints)
-        pix, z = render.project_perspective(verts[b : b + 1], K[b : b + 1])
+        kp, Kb = item.keypoints.copy(), K[b : b + 1].clone()
+        s = min(1.0, MAX_PICTURE_SIDE / max(h, w))  # bounded memory for huge images
+        if s < 1.0:
+            h, w = max(1, round(h * s)), max(1, round(w * s))
+            image = np.asarray(Image.fromarray(image).resize((w, h), Image.BILINEAR))
+            kp[:, :2] *= s
+            Kb[:, :2] *= s
+        left = draw_keypoints(image, kp)
+        pix, z = render.project_perspective(verts[b : b + 1], Kb)
         labels = render.hard_part_labels(pix, z, full_model.faces.cpu(), full_model.face_parts.cpu(), (h, w))[0]
         mid = overlay_labels(image, labels.numpy())
         # rendered at the panel's own (h, w): the body keeps its aspect (a square render resized
