@@ -29,20 +29,12 @@ from pathlib import Path
 import numpy as np
 
 
-def _iou_box(a: np.ndarray, b: np.ndarray) -> float:
-    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
-    x1, y1 = min(a[0] + a[2], b[0] + b[2]), min(a[1] + a[3], b[1] + b[3])
-    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
-    union = a[2] * a[3] + b[2] * b[3] - inter
-    return float(inter / union) if union > 0 else 0.0
-
-
 def detection_dataset(gt_dir: Path, det_dir: Path, out: Path, parts: str) -> dict:
     """A dataset with the gt's stems and cameras, the detected keypoints/boxes/masks, and gt/ (for
     eval); returns the detection scores. Items with no matching detection are left out (they count
     as failures in eval)."""
     from everybody.data import Dataset, DatasetWriter
-    from everybody.detect import Person
+    from everybody.detect import Person, box_iou
     from everybody.photos import _mask_of
 
     gt = Dataset(gt_dir)
@@ -60,7 +52,7 @@ def detection_dataset(gt_dir: Path, det_dir: Path, out: Path, parts: str) -> dic
             cands = by_source.get(Path(item.file_name).name, [])
             best, best_iou = None, 0.0
             for j in cands:
-                iou = _iou_box(det.bboxes[j], item.bbox)
+                iou = box_iou(det.bboxes[j], item.bbox)
                 if iou > best_iou:
                     best, best_iou = j, iou
             if best is None or best_iou < 0.5:

@@ -166,7 +166,8 @@ def _box_of(points: np.ndarray) -> np.ndarray:
     return np.concatenate([lo, hi - lo]).astype(np.float32)
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
+def box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two (x, y, w, h) boxes."""
     x0, y0 = max(a[0], b[0]), max(a[1], b[1])
     x1, y1 = min(a[0] + a[2], b[0] + b[2]), min(a[1] + a[3], b[1] + b[3])
     inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
@@ -246,7 +247,7 @@ def detect_people(rgb: np.ndarray, detector: PersonDetector | None = None) -> li
             if found is None:
                 break
             q = _describe(*found, W, H, cfg)
-            if q is None or any(_iou(q.bbox, p.bbox) > cfg.duplicate_iou for p in people):
+            if q is None or any(box_iou(q.bbox, p.bbox) > cfg.duplicate_iou for p in people):
                 break
             _erase(work, q.mask, q.keypoints)
             if _is_person(q.keypoints, cfg) and max(q.bbox[2], q.bbox[3]) >= cfg.min_box_px:
@@ -302,6 +303,6 @@ def _refine(rgb: np.ndarray, people: list[Person], k: int, det: PersonDetector) 
     full = np.zeros((H, W), np.float32)
     full[y0:y1, x0:x1] = prob
     q = _describe(lm, full, W, H, det.config)
-    if q is None or _iou(q.bbox, p.bbox) < 0.5 or not _is_person(q.keypoints, det.config):
+    if q is None or box_iou(q.bbox, p.bbox) < 0.5 or not _is_person(q.keypoints, det.config):
         return p
     return q
