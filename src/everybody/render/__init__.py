@@ -1,5 +1,7 @@
 """Rendering: exact z-buffer label maps (``hard``) and differentiable SoftRas-style part
-masks (``soft``), batched, in plain PyTorch (CPU or GPU).
+masks (``soft``), batched, CPU or GPU. The soft masks run as fused warp kernels
+(``soft_kernel``) where they can (float32) and in plain PyTorch, the reference, elsewhere
+(``SoftRenderConfig.backend``).
 
 Conventions shared by every function here:
 

@@ -16,6 +16,7 @@ Conventions
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -85,6 +86,23 @@ def edge_neighbours(faces: torch.Tensor) -> torch.Tensor:
     pos = torch.searchsorted(sk, twin).clamp_max(sk.numel() - 1)
     nb = torch.where(sk[pos] == twin, torch.div(order[pos], 3, rounding_mode="floor"), -1)
     return nb.view(-1, 3)
+
+
+_NEIGHBOURS: dict[int, tuple[weakref.ref, int, torch.Tensor]] = {}
+
+
+def edge_neighbours_cached(faces: torch.Tensor) -> torch.Tensor:
+    """``edge_neighbours(faces)``, computed once per faces tensor (a body model's topology is
+    rendered at every iteration of a fit; the argsort and search cost as much as the rest of
+    a small render). Keyed on the tensor object and its version counter, so an in-place
+    change of ``faces`` recomputes; the entry goes when the tensor does."""
+    key = id(faces)
+    hit = _NEIGHBOURS.get(key)
+    if hit is not None and hit[0]() is faces and hit[1] == faces._version:
+        return hit[2]
+    nb = edge_neighbours(faces)
+    _NEIGHBOURS[key] = (weakref.ref(faces, lambda _, k=key: _NEIGHBOURS.pop(k, None)), faces._version, nb)
+    return nb
 
 
 def twice_area(xy: torch.Tensor) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Differentiable SoftRas-style silhouettes and six-part masks, in plain PyTorch.
+"""Differentiable SoftRas-style silhouettes and six-part masks: the model and its PyTorch reference.
 
 Model (per face j and pixel centre q; pixel conventions as in ``everybody.render.pairs``)
 --------------------------------------------------------------------------------------
@@ -35,18 +35,29 @@ D_j is not negligible, so over an occluded part it reaches up to about d_max bey
 edge (while its silhouette blur is the usual one).
 
 Implementation: each face's box rows are narrowed to the columns within d_max of all three
-edge lines and grouped by width into chunks (``pairs.group_spans``); along a span every
-per-pair quantity (signed edge distances, edge parameters, plane depth) is affine in the
-column, so a chunk is a handful of broadcast ops on (3, width, spans) blocks, without
-gathers. Per-pixel sums use ``index_add_`` and the maximum ``scatter_reduce_`` on
-accumulators over the touched pixels only. The backward pass is hand-written: the forward
-keeps a few numbers per pair (about 32 bytes) and no pair-sized autograd graph is built.
+edge lines (``_row_spans``); these spans are the pairs, for both back ends.
+
+* ``backend="torch"``, the reference (and the fallback: float64, no warp): the spans are
+  grouped by width into chunks (``pairs.group_spans``); along a span every per-pair quantity
+  (signed edge distances, edge parameters, plane depth) is affine in the column, so a chunk
+  is a handful of broadcast ops on (3, width, spans) blocks, without gathers. Per-pixel sums
+  use ``index_add_`` and the maximum ``scatter_reduce_`` on accumulators over the touched
+  pixels only. The backward pass is hand-written: the forward keeps a few numbers per pair
+  (about 32 bytes) and no pair-sized autograd graph is built.
+* ``backend="kernel"`` (the default where it runs): ``soft_kernel``'s fused warp kernels,
+  one thread per face walking its spans, every pair in registers, nothing pair-sized in
+  memory; they build the face table themselves and skip the pairs of pixels whose masks
+  are exact without them (covered for sure, S = 1 in float32, by faces of one part). The
+  span bounds come from the same function (``_bounds_from_rows``) and each row's first and
+  last column from the same single-rounding multiply-add, so both enumerate the same pairs.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -77,6 +88,11 @@ class SoftRenderConfig:
         interior. Without it every internal edge leaves a groove (``S = 0.75`` on the edge),
         which on a coarse mesh at fitting resolution covers about half the interior and
         biases L_shape (see the module notes).
+    backend: "auto" runs the fused kernels of ``soft_kernel`` (warp) where they can (float32
+        on the CPU or CUDA, warp importable and its module compiled or cached) and this
+        module's PyTorch renderer, the reference, elsewhere (e.g. float64 for gradcheck);
+        "kernel" insists on the kernels (RuntimeError where they cannot run); "torch" is the
+        reference. Both give the same masks and gradients to float32 rounding.
     """
 
     sigma: float = 1.0
@@ -86,6 +102,7 @@ class SoftRenderConfig:
     near: float = 1e-4
     cull_backfaces: bool = True
     merge_internal_edges: bool = True
+    backend: Literal["auto", "kernel", "torch"] = "auto"
 
     @property
     def blur_radius(self) -> float:
@@ -101,6 +118,8 @@ class SoftRenderConfig:
             raise ValueError(f"SoftRenderConfig.eps: must lie in (0, 0.5), got {self.eps}")
         if self.chunk_pairs < 1:
             raise ValueError(f"SoftRenderConfig.chunk_pairs: must be >= 1, got {self.chunk_pairs}")
+        if self.backend not in ("auto", "kernel", "torch"):
+            raise ValueError(f"SoftRenderConfig.backend: expected 'auto', 'kernel' or 'torch', got {self.backend!r}")
         return self
 
 
@@ -159,36 +178,61 @@ def _active_pixels(start: torch.Tensor, length: torch.Tensor, npix: int) -> tupl
     return torch.nonzero(covered).squeeze(1), cid.index_select(0, start).long() - 1
 
 
-def _prepare(
-    pix: torch.Tensor,
-    depth: torch.Tensor,
-    faces: torch.Tensor,
-    face_parts: torch.Tensor | None,
-    size: tuple[int, int],
-    cfg: SoftRenderConfig,
-) -> tuple[torch.Tensor, _Plan]:
-    """Face table (26, K) of the rendered faces (differentiable in pix and depth) and the plan."""
-    H, W = size
-    B = pix.shape[0]
-    sel = P.select_faces(pix, depth, faces, size, cfg.near, cfg.blur_radius, cfg.cull_backfaces, _AREA_EPS)
-    xy, z = P.gather_faces(pix, depth, sel.vidx)
-    kb = sel.batch
-    sgn = torch.sign(sel.area).to(pix.dtype)
-    org = torch.stack([sel.x0, sel.y0], 0).to(pix.dtype)  # (2, K) local origin: the box corner
-
-    # normalised inverse depth, per image (the normaliser is differentiated too)
+def _normalised_inverse_depth(z: torch.Tensor, kb: torch.Tensor, batch: int) -> torch.Tensor:
+    """(3, K) zeta of every face vertex: inverse depth normalised per image to [0, 1] (the
+    normaliser, near and far over the image's rendered vertices, is differentiated too)."""
     iz = 1.0 / z.T  # (3, K)
-    hi = torch.full((B,), -math.inf, dtype=iz.dtype, device=iz.device).scatter_reduce(
+    hi = torch.full((batch,), -math.inf, dtype=iz.dtype, device=iz.device).scatter_reduce(
         0, kb, iz.amax(0), "amax", include_self=True
     )
-    lo = torch.full((B,), math.inf, dtype=iz.dtype, device=iz.device).scatter_reduce(
+    lo = torch.full((batch,), math.inf, dtype=iz.dtype, device=iz.device).scatter_reduce(
         0, kb, iz.amin(0), "amin", include_self=True
     )
     rng = torch.where(torch.isfinite(hi - lo), hi - lo, torch.ones_like(hi))
     scale = 1.0 / torch.maximum(rng, 1e-9 * hi.detach().abs().clamp_min(1e-30).nan_to_num(1.0, 1.0, 1.0))
-    zeta = (iz - lo.index_select(0, kb)) * scale.index_select(0, kb)  # (3, K) in [0, 1]
+    return (iz - lo.index_select(0, kb)) * scale.index_select(0, kb)  # (3, K) in [0, 1]
 
-    # per-face terms, (3, K) or (K,), in the face's local frame
+
+def _edge_rows(
+    xy: torch.Tensor, zeta: torch.Tensor, sel: P.FaceSelection, cfg: SoftRenderConfig
+) -> tuple[torch.Tensor, ...]:
+    """Rows of the face table, from the same expressions as ``_face_table`` (so bit-identical;
+    the fused kernels' plan uses them): N's slope in v, offset and u coefficient (3, K) each,
+    which bound a face's spans (``_bounds_from_rows``); the depth plane's slope, offset and
+    u coefficient (3, K) (its rounding is amplified 1 / gamma times in the depth softmax); and
+    the faces' signs (K,)."""
+    sgn = torch.sign(sel.area).to(xy.dtype)
+    org = torch.stack([sel.x0, sel.y0], 0).to(xy.dtype)
+    px = xy[..., 0].T - org[0]
+    py = xy[..., 1].T - org[1]
+    ex = px.roll(-1, 0) - px
+    ey = py.roll(-1, 0) - py
+    ell = (ex * ex + ey * ey).sqrt()
+    a2 = ex[0] * (-ey[2]) + ey[0] * ex[2]
+    a2 = torch.where(a2.abs() >= _PLANE_AREA, a2, _PLANE_AREA * sgn)
+    h = ey * px - ex * py
+    sl = sgn * ((1.0 / math.sqrt(cfg.sigma)) / ell)
+    zr = zeta.roll(1, 0)
+    plane = torch.stack([(ex * zr).sum(0) / a2, (h * zr).sum(0) / a2, -(ey * zr).sum(0) / a2])
+    return ex * sl, h * sl, -ey * sl, plane, sgn
+
+
+def _face_table(
+    pix: torch.Tensor,
+    depth: torch.Tensor,
+    faces: torch.Tensor,
+    size: tuple[int, int],
+    cfg: SoftRenderConfig,
+) -> tuple[torch.Tensor, P.FaceSelection]:
+    """Face table (26, K) of the rendered faces (differentiable in pix and depth) and the faces."""
+    B = pix.shape[0]
+    sel = P.select_faces(pix, depth, faces, size, cfg.near, cfg.blur_radius, cfg.cull_backfaces, _AREA_EPS)
+    xy, z = P.gather_faces(pix, depth, sel.vidx)
+    sgn = torch.sign(sel.area).to(pix.dtype)
+    org = torch.stack([sel.x0, sel.y0], 0).to(pix.dtype)  # (2, K) local origin: the box corner
+    zeta = _normalised_inverse_depth(z, sel.batch, B)
+
+    # per-face terms, (3, K) or (K,), in the face's local frame (as in ``_edge_rows``)
     px = xy[..., 0].T - org[0]
     py = xy[..., 1].T - org[1]
     ex = px.roll(-1, 0) - px  # e_k = p_{k+1} - p_k
@@ -214,40 +258,86 @@ def _prepare(
         zeta.amax(0)[None],
     ]
     table = torch.cat(slope + offset + const, 0)
+    return table, sel
 
+
+@torch.no_grad()
+def _row_spans(table: torch.Tensor, sel: P.FaceSelection, cfg: SoftRenderConfig) -> tuple[torch.Tensor, ...]:
+    """Every row of every face box, narrowed to the columns where each edge's signed distance
+    is >= -d_max (the triangle grown by d_max, mitred; it contains all pairs with D >= eps).
+
+    Returns (face, row, v, lo, width), each (R,): face index (into K) and pixel row (long);
+    v, the row's local y (row - box top + 1/2); lo, the span's first column counted from the
+    box's left column; width, its number of columns (0: an empty row); lo and width as floats
+    (integral values) of the table's dtype.
+    """
+    q_lo, q_hi = _column_bounds(table, cfg)
+    face, row = P.box_rows(sel.y0, sel.ny)
+    v = (row - sel.y0.index_select(0, face)).to(table.dtype) + 0.5
+    g_lo = q_lo.index_select(1, face)
+    g_hi = q_hi.index_select(1, face)
+    lim = sel.nx.index_select(0, face).to(table.dtype)
+    # q0 + q1 v: torch's addcmul rounds once (a fused multiply-add on AVX2/AVX512 CPUs and
+    # CUDA); the fused kernels evaluate it the same way and so enumerate exactly these pairs
+    lo_j = torch.addcmul(g_lo[:3], g_lo[3:], v).amax(0).clamp_(-1.0, 1e6).ceil_().clamp_min_(0.0)
+    hi_j = torch.minimum(torch.addcmul(g_hi[:3], g_hi[3:], v).amin(0).clamp_(-1.0, 1e6).floor_(), lim - 1.0)
+    width = (hi_j - lo_j + 1.0).clamp_min_(0.0)
+    return face, row, v, lo_j, width
+
+
+@torch.no_grad()
+def _column_bounds(table: torch.Tensor, cfg: SoftRenderConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per face, (6, K) each: the columns j of a row at local height v that a face's pairs use
+    are those with max_k(q_lo[k] + q_lo[3 + k] v) <= j <= min_k(q_hi[k] + q_hi[3 + k] v)."""
+    td = table.detach()
+    return _bounds_from_rows(td[0:3], td[_NAFF : _NAFF + 3], td[2 * _NAFF : 2 * _NAFF + 3], cfg)
+
+
+def _bounds_from_rows(
+    slope: torch.Tensor, offset: torch.Tensor, bk: torch.Tensor, cfg: SoftRenderConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``_column_bounds`` from the rows of N: slope (in v), offset and u coefficient, (3, K)."""
+    # column j of a row at local height v is kept when every edge has b j >= r, i.e.
+    # j >= q (b > 0) or j <= q (b < 0) with q affine in v (b ~ 0: an infeasible r gives
+    # a huge q and an empty row, a feasible one no constraint)
+    bk = torch.where(bk.abs() > 1e-12, bk, 1e-12)
+    dmax = 1.0001 * math.sqrt(math.log((1.0 - cfg.eps) / cfg.eps))  # in units of sqrt(sigma)
+    alpha = (-dmax - 0.5 * bk - offset) / bk
+    beta = -slope / bk
+    big = torch.full_like(alpha, 1e9)
+    pos = bk > 0
+    q_lo = torch.cat([torch.where(pos, alpha, -big), torch.where(pos, beta, 0.0)], 0)  # (6, K)
+    q_hi = torch.cat([torch.where(pos, big, alpha), torch.where(pos, 0.0, beta)], 0)
+    return q_lo, q_hi
+
+
+def _face_parts(face_parts: torch.Tensor | None, sel: P.FaceSelection, num_faces: int) -> torch.Tensor:
+    """(K,) part id of every selected face (0 without parts)."""
+    if face_parts is None:
+        return torch.zeros_like(sel.keep)
+    fpart = face_parts.to(device=sel.keep.device, dtype=torch.long)
+    return fpart.index_select(0, sel.keep - sel.batch * num_faces)
+
+
+def _prepare(
+    pix: torch.Tensor,
+    depth: torch.Tensor,
+    faces: torch.Tensor,
+    face_parts: torch.Tensor | None,
+    size: tuple[int, int],
+    cfg: SoftRenderConfig,
+) -> tuple[torch.Tensor, _Plan]:
+    """Face table (26, K) of the rendered faces (differentiable in pix and depth) and the
+    reference back end's plan (spans sorted by width and chunked)."""
+    H, W = size
+    B = pix.shape[0]
+    table, sel = _face_table(pix, depth, faces, size, cfg)
+    kb = sel.batch
     with torch.no_grad():
-        # row spans: each box row narrowed to the columns where every edge's signed distance
-        # is >= -d_max (the triangle grown by d_max, mitred; it contains all pairs with D >= eps)
-        face, row = P.box_rows(sel.y0, sel.ny)
-        # column j of a row at local height v is kept when every edge has b j >= r, i.e.
-        # j >= q (b > 0) or j <= q (b < 0) with q affine in v (b ~ 0: an infeasible r gives
-        # a huge q and an empty row, a feasible one no constraint)
-        td = table.detach()
-        bk = td[2 * _NAFF : 2 * _NAFF + 3]
-        bk = torch.where(bk.abs() > 1e-12, bk, 1e-12)
-        dmax = 1.0001 * math.sqrt(math.log((1.0 - cfg.eps) / cfg.eps))  # in units of sqrt(sigma)
-        alpha = (-dmax - 0.5 * bk - td[_NAFF : _NAFF + 3]) / bk
-        beta = -td[0:3] / bk
-        big = torch.full_like(alpha, 1e9)
-        pos = bk > 0
-        q_lo = torch.cat([torch.where(pos, alpha, -big), torch.where(pos, beta, 0.0)], 0)  # (6, K)
-        q_hi = torch.cat([torch.where(pos, big, alpha), torch.where(pos, 0.0, beta)], 0)
-        v = (row - sel.y0.index_select(0, face)).to(td.dtype) + 0.5
-        g_lo = q_lo.index_select(1, face)
-        g_hi = q_hi.index_select(1, face)
-        lim = sel.nx.index_select(0, face).to(td.dtype)
-        lo_j = torch.addcmul(g_lo[:3], g_lo[3:], v).amax(0).clamp_(-1.0, 1e6).ceil_().clamp_min_(0.0)
-        hi_j = torch.minimum(
-            torch.addcmul(g_hi[:3], g_hi[3:], v).amin(0).clamp_(-1.0, 1e6).floor_(), lim - 1.0
-        )
-        width = (hi_j - lo_j + 1.0).clamp_min_(0.0).long()
-        spans = P.group_spans(face, row, lo_j.long(), width, cfg.chunk_pairs)
+        face, row, _, lo_j, width = _row_spans(table, sel, cfg)
+        spans = P.group_spans(face, row, lo_j.long(), width.long(), cfg.chunk_pairs)
         sf = spans.face
-        if face_parts is None:
-            part = torch.zeros_like(sf)
-        else:
-            fpart = face_parts.to(device=pix.device, dtype=torch.long)
-            part = fpart.index_select(0, (sel.keep - kb * faces.shape[0]).index_select(0, sf))
+        part = _face_parts(face_parts, sel, faces.shape[0]).index_select(0, sf)
         start = (kb * (H * W) + sel.x0).index_select(0, sf) + spans.row * W + spans.col
         widths = torch.repeat_interleave(
             torch.tensor([c[2] for c in spans.chunks], dtype=torch.long, device=sf.device),
@@ -271,6 +361,35 @@ def _prepare(
     return table, plan
 
 
+def _prepare_kernel(
+    pix: torch.Tensor,
+    depth: torch.Tensor,
+    faces: torch.Tensor,
+    face_parts: torch.Tensor | None,
+    size: tuple[int, int],
+    cfg: SoftRenderConfig,
+):
+    """The rendered faces' vertices (K, 6) and normalised inverse depths (K, 3), both
+    differentiable, and the fused kernels' plan: per face, its box, part, merged edges, the
+    column bounds of its rows (bit-identical to the reference's, so both back ends enumerate
+    the same pairs) and its depth plane's rows (bit-identical too: the depth softmax
+    amplifies their rounding 1 / gamma times); the kernels build the rest of the table."""
+    from everybody.render import soft_kernel as SK
+
+    sel = P.select_faces(pix, depth, faces, size, cfg.near, cfg.blur_radius, cfg.cull_backfaces, _AREA_EPS)
+    xy, z = P.gather_faces(pix, depth, sel.vidx)
+    zeta = _normalised_inverse_depth(z, sel.batch, pix.shape[0])
+    with torch.no_grad():
+        slope, offset, bk, plane, sgn = _edge_rows(xy.detach(), zeta.detach(), sel, cfg)
+        q_lo, q_hi = _bounds_from_rows(slope, offset, bk, cfg)
+        part = _face_parts(face_parts, sel, faces.shape[0]) if face_parts is not None else None
+        pen = None
+        if cfg.merge_internal_edges and cfg.cull_backfaces and sel.keep.numel():
+            pen = _internal_edge_penalty(sel, faces, pix.shape[0]).to(pix.dtype)
+        plan = SK.KernelPlan(sel, sgn, plane, q_lo, q_hi, part, pen, pix.shape[0], size, 1.0 / math.sqrt(cfg.sigma))
+    return xy.reshape(-1, 6), zeta.T, plan
+
+
 _INTERNAL_PEN = 1e3  # in units of d^2 / sigma: D = 1 to float precision once x > 40
 
 
@@ -278,7 +397,7 @@ def _internal_edge_penalty(sel: P.FaceSelection, faces: torch.Tensor, batch: int
     """(3, K) ``_INTERNAL_PEN`` on the edges of the selected faces whose neighbour (across the
     edge) is rendered too, 0 elsewhere."""
     F = faces.shape[0]
-    nb = P.edge_neighbours(faces.to(sel.keep.device))  # (F, 3)
+    nb = P.edge_neighbours_cached(faces.to(sel.keep.device))  # (F, 3)
     rendered = torch.zeros(batch * F, dtype=torch.bool, device=sel.keep.device)
     rendered[sel.keep] = True
     local = sel.keep - sel.batch * F
@@ -475,6 +594,66 @@ class _SoftRaster(torch.autograd.Function):
         return torch.zeros_like(table).index_add_(1, plan.spans.face, gspan), None, None, None
 
 
+_KERNEL_ERROR: dict[str, str] = {}  # device type -> why the kernels cannot run there
+
+
+def kernel_unavailable(device: torch.device | str = "cpu") -> str | None:
+    """Why the fused kernels cannot run on ``device`` (None: they can). The first call per
+    device imports warp and compiles the kernel module (or loads it from warp's cache)."""
+    dev = torch.device(device)
+    if dev.type not in ("cpu", "cuda"):
+        return f"device {dev.type!r} is not supported by the kernels"
+    key = "cpu" if dev.type == "cpu" else f"cuda:{dev.index if dev.index is not None else torch.cuda.current_device()}"
+    if key not in _KERNEL_ERROR:
+        try:
+            from everybody.render import soft_kernel
+
+            soft_kernel.load(key)
+            _KERNEL_ERROR[key] = ""
+        except Exception as e:  # noqa: BLE001 - any failure (import, compiler) means the reference
+            _KERNEL_ERROR[key] = f"{type(e).__name__}: {e}"
+    return _KERNEL_ERROR[key] or None
+
+
+def _use_kernel(cfg: SoftRenderConfig, pix: torch.Tensor, depth: torch.Tensor) -> bool:
+    if cfg.backend == "torch":
+        return False
+    why = None
+    if pix.dtype != torch.float32 or depth.dtype != torch.float32:
+        why = f"the kernels take float32 pix and depth, got {pix.dtype} and {depth.dtype}"
+    else:
+        why = kernel_unavailable(pix.device)
+    if why is None:
+        return True
+    if cfg.backend == "kernel":
+        raise RuntimeError(f"SoftRenderConfig(backend='kernel'): {why}")
+    if not why.startswith("the kernels take") and why not in _WARNED:
+        _WARNED.add(why)
+        warnings.warn(f"soft renderer: using the PyTorch reference ({why})", RuntimeWarning, stacklevel=3)
+    return False
+
+
+_WARNED: set[str] = set()
+
+
+def _render_kernel(
+    pix: torch.Tensor,
+    depth: torch.Tensor,
+    faces: torch.Tensor,
+    face_parts: torch.Tensor | None,
+    size: tuple[int, int],
+    cfg: SoftRenderConfig,
+) -> torch.Tensor:
+    from everybody.render.soft_kernel import SoftRasterKernel
+
+    xy, zeta, plan = _prepare_kernel(pix, depth, faces, face_parts, size, cfg)
+    inv_g = 1.0 / cfg.gamma
+    with_parts = face_parts is not None
+    one_pass = with_parts and 0.5 * (inv_g - _LOG_D_FLOOR) <= _EXP_RANGE.get(torch.float32, 0.0)
+    offset = 0.5 * (inv_g + _LOG_D_FLOOR)
+    return SoftRasterKernel.apply(xy, zeta, plan, cfg.gamma, with_parts, one_pass, offset)
+
+
 def _check_parts(faces: torch.Tensor, face_parts: torch.Tensor) -> None:
     if face_parts.shape != (faces.shape[0],):
         raise ValueError(f"face_parts: expected ({faces.shape[0]},) part ids, got {tuple(face_parts.shape)}")
@@ -510,8 +689,11 @@ def soft_part_masks(
     H, W = P.check_mesh_inputs(pix, depth, faces, size)
     _check_parts(faces, face_parts)
     cfg = _config(config, sigma, gamma)
-    coef, plan = _prepare(pix, depth, faces, face_parts, (H, W), cfg)
-    probs = _SoftRaster.apply(coef, plan, cfg.gamma, True)
+    if _use_kernel(cfg, pix, depth):
+        probs = _render_kernel(pix, depth, faces, face_parts, (H, W), cfg)
+    else:
+        coef, plan = _prepare(pix, depth, faces, face_parts, (H, W), cfg)
+        probs = _SoftRaster.apply(coef, plan, cfg.gamma, True)
     return probs.view(pix.shape[0], NUM_PARTS, H, W).to(pix.dtype)
 
 
@@ -529,8 +711,11 @@ def soft_silhouette(
     """
     H, W = P.check_mesh_inputs(pix, depth, faces, size)
     cfg = _config(config, sigma, None)
-    coef, plan = _prepare(pix, depth, faces, None, (H, W), cfg)
-    sil = _SoftRaster.apply(coef, plan, cfg.gamma, False)
+    if _use_kernel(cfg, pix, depth):
+        sil = _render_kernel(pix, depth, faces, None, (H, W), cfg)
+    else:
+        coef, plan = _prepare(pix, depth, faces, None, (H, W), cfg)
+        sil = _SoftRaster.apply(coef, plan, cfg.gamma, False)
     return sil.view(pix.shape[0], H, W).to(pix.dtype)
 
 
