@@ -13,6 +13,9 @@ import platform
 import time
 from dataclasses import replace
 
+import everybody  # noqa: F401  - first: its thread policy (passive OpenMP waiting) applies before torch loads
+
+# isort: split
 import torch
 
 METHODS = {
