@@ -188,9 +188,10 @@ def overlay_mesh(
 ) -> np.ndarray:
     """The shaded mesh (camera frame, metres) blended over ``image`` (H, W, 3) uint8 with opacity
     ``alpha``, seen through K (3, 3) in the image's pixels; ``outline`` draws its silhouette edge.
-    ``supersample`` defaults to 2 for images up to 1600 px on the long side, else 1."""
+    ``supersample`` defaults to 2 for images up to 900 px on the long side, else 1 (a 2x raster of a
+    1500 px photo took 4.5 s)."""
     H, W = image.shape[:2]
-    ss = supersample if supersample is not None else (2 if max(H, W) <= 1600 else 1)
+    ss = supersample if supersample is not None else (2 if max(H, W) <= 900 else 1)
     rgb, cov = shade_mesh(vertices_cam, K, faces, face_parts, (H, W), supersample=ss)
     img = image.astype(np.float32)
     a = alpha * cov[..., None]

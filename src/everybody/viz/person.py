@@ -77,7 +77,7 @@ COLUMNS = (
     "scale_factor", "silhouette_iou", "keypoint_error_px", "keypoint_score", "mesh", "warnings", "error",
 )  # fmt: skip
 PRIOR_SCALE = "model prior (no --height given)"
-VIEW_HEIGHT = 720  # px, front and side views
+VIEW_HEIGHT = 560  # px, front and side views (rendered 2x supersampled)
 # thresholds of the warnings (module docstring)
 LOOSE_CLOTHING_RATIO = 1.15
 LOW_SCORE = 0.5
