@@ -71,7 +71,8 @@ def detection_dataset(gt_dir: Path, det_dir: Path, out: Path, parts: str) -> dic
             sil_iou.append(float((gmask & dmask).sum() / max((gmask | dmask).sum(), 1)))
             mask = _mask_of(Person(keypoints=kd, scores=np.ones(17), mask=dmask, bbox=det.bboxes[best], score=1.0), parts)
             w.add(item.stem, kd, det.bboxes[best], item.width, item.height, K=item.K,
-                  image=(gt_dir / "images" / item.file_name).read_bytes(), mask=mask, file_name=item.file_name)  # fmt: skip
+                  image=(gt_dir / "images" / item.file_name).read_bytes(), mask=mask, file_name=item.file_name,
+                  extras={"annotation": det.extras(best)["annotation"]})  # fmt: skip
             (out / "gt").mkdir(exist_ok=True)
             shutil.copy(gt.gt_path(i), out / "gt" / (item.stem + ".npz"))
     n = len(gt)
