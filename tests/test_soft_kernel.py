@@ -14,6 +14,7 @@ import torch
 from everybody import render
 from everybody.render import pairs as P
 from everybody.render import soft
+from test_render import quads  # one builder of quad scenes for both renderer test files
 
 pytestmark = pytest.mark.skipif(
     soft.kernel_unavailable("cpu") is not None, reason=f"soft kernels unavailable: {soft.kernel_unavailable('cpu')}"
@@ -81,17 +82,6 @@ def _compare(pix, depth, faces, parts, size, with_f64=True, mask_tol=1e-5, grad_
                 ek, er = (float((t - e).abs().max() if kind == "max" else (t - e).norm()) for t in (k, r))
                 assert ek <= 1.5 * er + floor, (name, kind, ek, er)
     return ker
-
-
-def _quads(rects, depths, parts):
-    """Front-facing quads (two triangles each) [(x0, y0, x1, y1)] at the given depths and parts."""
-    xy, dep, faces, fparts = [], [], [], []
-    for n, ((x0, y0, x1, y1), z, p) in enumerate(zip(rects, depths, parts, strict=True)):
-        xy += [[x0, y0], [x0, y1], [x1, y1], [x1, y0]]
-        dep += [z] * 4
-        faces += [[4 * n, 4 * n + 1, 4 * n + 2], [4 * n, 4 * n + 2, 4 * n + 3]]
-        fparts += [p, p]
-    return torch.tensor([xy], dtype=torch.float32), torch.tensor([dep]), torch.tensor(faces), torch.tensor(fparts)
 
 
 @pytest.fixture(scope="module")
@@ -226,7 +216,7 @@ def test_small_gamma_two_passes(coarse):
 def test_quads_occlusion_and_soup():
     """Small synthetic scenes: an occluding quad, and a random triangle soup with slivers,
     huge coordinates and vertices behind the camera (as tests/test_render.py)."""
-    pix, dep, faces, parts = _quads([(4, 4, 20, 28), (8, 10, 30, 14), (2, 20, 9, 31)], [5.0, 3.0, 4.0], [1, 2, 4])
+    pix, dep, faces, parts = quads([(4, 4, 20, 28), (8, 10, 30, 14), (2, 20, 9, 31)], [5.0, 3.0, 4.0], [1, 2, 4])
     pix = pix + 0.3 * torch.rand(pix.shape, generator=torch.Generator().manual_seed(1))
     # flat quads: the depth gradient is 0 up to float32 noise (1e-5), which only float64 judges
     _compare(pix, dep, faces, parts, (32, 32), grad_rel=None, sigma=1.0)
@@ -300,7 +290,7 @@ def test_threaded_cpu_launches_equal_serial(coarse, monkeypatch):
 
 
 def test_backend_selection_and_fallback():
-    pix, dep, faces, parts = _quads([(2, 2, 9, 10), (4, 5, 12, 8)], [5.0, 3.0], [1, 2])
+    pix, dep, faces, parts = quads([(2, 2, 9, 10), (4, 5, 12, 8)], [5.0, 3.0], [1, 2])
     pix, dep = pix.double() + 0.3, dep.double()
     # float64: the reference (auto), an error when the kernels are insisted on
     out = render.soft_part_masks(pix, dep, faces, parts, (10, 13))
