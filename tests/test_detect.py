@@ -173,3 +173,18 @@ def test_cli_detect_bad_file_among_good(tmp_path):
     assert "notes.txt" in r.output and "cut.jpg" in r.output
     r = CliRunner().invoke(app, ["detect", str(tmp_path / "nope"), "--out", str(tmp_path / "ds2")])
     assert r.exit_code == 2 and "nope" in r.output
+
+
+def test_other_settings_redo_the_photos(tmp_path):
+    src = tmp_path / "grace.jpg"
+    Image.fromarray(_grace()).save(src)
+    out = tmp_path / "ds"
+    detect_photos([src], out, PhotoConfig(), progress=False)
+    again = detect_photos([src], out, PhotoConfig(), progress=False)
+    assert again["skipped"] == 1
+    other = detect_photos([src], out, PhotoConfig(focal_px=900.0), progress=False)
+    assert other["skipped"] == 0 and other["people"] == 1
+    ds = Dataset(out)
+    assert ds.stems == ["grace_p1"] and ds.K[0][0, 0] == pytest.approx(900.0)
+    log = json.loads((out / "photos.json").read_text())["photos"]
+    assert len(log) == 1

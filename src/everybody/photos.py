@@ -18,8 +18,9 @@ person per image), stem ``<photo stem>_p<k>`` with k = 1, 2, ... by decreasing b
   ("--focal" | "exif" | "default"), ``images[].photo_scale`` (dataset pixels per original
   pixel), ``annotations[].keypoint_scores`` (17 visibilities) and ``annotations[].score``.
 * ``photos.json``: one record per photo (source, status "ok" | "no_person" | "failed", error,
-  the stems of its people). A photo is identified by its path, size and modification time, so
-  a rerun skips photos already done and redoes changed ones; records and annotations.json are
+  the stems of its people). A photo is identified by its path, size and modification time and
+  the settings (``PhotoConfig``), so a rerun skips photos already done and redoes changed ones
+  (or all, with other settings); records and annotations.json are
   rewritten atomically every ``flush_every`` photos, so a killed run loses at most those.
 """
 
@@ -66,9 +67,21 @@ def person_stem(photo_stem: str, k: int) -> str:
     return f"{photo_stem}_p{k}"
 
 
-def _photo_key(path: Path) -> str:
+def _settings_hash(cfg: PhotoConfig) -> str:
+    """8 hex digits of the settings that change what is written for a photo."""
+    import hashlib
+    import json
+    from dataclasses import asdict
+
+    d = asdict(cfg)
+    d.pop("flush_every", None)
+    return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
+def _photo_key(path: Path, settings: str) -> str:
+    """A photo's identity: its path, size, modification time and the detection settings."""
     st = path.stat()
-    return f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+    return f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{settings}"
 
 
 def _jpeg(rgb: np.ndarray, quality: int) -> bytes:
@@ -171,6 +184,7 @@ def detect_photos(
     log = _Log(out)
     done_keys = set(log.records)
     old_by_source = log.by_source()
+    settings = _settings_hash(cfg)
     stats = {"photos": len(paths) + len(bad_inputs), "people": 0, "no_person": 0, "failed": list(bad_inputs),
              "skipped": 0, "dataset": str(out)}  # fmt: skip
     detector: PersonDetector | None = None
@@ -180,7 +194,7 @@ def detect_photos(
         for path in paths:
             source = str(path)
             try:
-                key = _photo_key(path)
+                key = _photo_key(path, settings)
             except OSError as e:
                 stats["failed"].append({"source": source, "error": f"{path}: cannot stat: {e.strerror}"})
                 bar.update(1)
