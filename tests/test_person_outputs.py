@@ -411,3 +411,24 @@ def test_anny_mean_body_measurements(anny_full):
     assert 0.85 < mean["chest_m"] < 1.05
     assert 0.65 < mean["girths"].waist_m < 0.9  # narrowest torso girth, next to Anny's own waist
     assert heavy["hip_m"] > mean["hip_m"] + 0.05 and heavy["chest_m"] > mean["chest_m"] + 0.02
+
+
+def test_rerun_reuses_each_persons_outputs(fitted, body, tmp_path):
+    """A rerun (a resumed photo job) loads each person's stored row instead of rendering again;
+    other options or a refitted person are redone."""
+    ds, fd = fitted
+    out = tmp_path / "o"
+    first = write_person_outputs(ds, fd, out, body=body["pb"], progress=False)
+    pics = sorted(out.glob("pictures/*.png"))
+    stamp = {p: p.stat().st_mtime_ns for p in pics}
+    again = write_person_outputs(ds, fd, out, body=body["pb"], progress=False)
+    assert {p: p.stat().st_mtime_ns for p in pics} == stamp  # nothing re-rendered
+    assert [r["stem"] for r in again] == [r["stem"] for r in first]
+    for a, b in zip(first, again, strict=True):
+        assert a["status"] == b["status"] and a.get("height_m") == b.get("height_m")
+        assert a.get("warnings") == b.get("warnings")
+    taller = write_person_outputs(ds, fd, out, body=body["pb"], progress=False, height_m=1.9)
+    assert all(r["height_m"] == pytest.approx(1.9) for r in taller if r["status"] == "ok")
+    (out / first[0]["pictures"]["overlay"]).unlink()  # a missing file: that person is redone
+    write_person_outputs(ds, fd, out, body=body["pb"], progress=False, height_m=1.9)
+    assert (out / first[0]["pictures"]["overlay"]).is_file()

@@ -325,6 +325,12 @@ def write_person_outputs(
         if item["status"] != "ok":
             rows.append(row)
             continue
+        cache = out / ROWS_DIR / f"{stem}.json"
+        key = _row_key(fits.path(stem), fmt, _height_for(height_m, stem), pictures)
+        cached = _cached_row(cache, key, out)
+        if cached is not None:  # a rerun: this person's outputs are already written
+            rows.append(cached)
+            continue
         try:
             fit = fits.load(stem)
             bid = fit["body_model"]
@@ -338,9 +344,51 @@ def write_person_outputs(
         except (DataError, OSError, ValueError, RuntimeError, KeyError) as e:  # recorded, the others go on
             row.update({k: None for k in COLUMNS if k not in ("stem", "source")}, warnings=[], pictures={})
             row.update(status="failed", error=f"outputs: {type(e).__name__}: {e}")
-        rows.append(_round_row(row))
+        row = _round_row(row)
+        if row["status"] == "ok":
+            _store_row(cache, key, row)
+        rows.append(row)
     write_measurements(rows, out)
     return rows
+
+
+ROWS_DIR = "rows"  # OUT/rows/<stem>.json: each person's output row, so that a rerun skips it
+
+
+def _row_key(npz: Path, fmt: str, height: float | None, pictures: bool) -> str:
+    """What a person's outputs depend on: the fit file (size, mtime) and the output options."""
+    try:
+        st = npz.stat()
+    except OSError:
+        return ""
+    return f"{st.st_size}|{st.st_mtime_ns}|{fmt}|{height}|{pictures}"
+
+
+def _cached_row(path: Path, key: str, out: Path) -> dict[str, Any] | None:
+    """The stored row if it was made with ``key`` and every file it names still exists."""
+    if not key or not path.is_file():
+        return None
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    row = obj.get("row") if isinstance(obj, dict) and obj.get("key") == key else None
+    if not isinstance(row, dict):
+        return None
+    files = [row.get("mesh"), *dict(row.get("pictures") or {}).values()]
+    if not all(isinstance(f, str) and (out / f).is_file() for f in files if f is not None):
+        return None
+    return row
+
+
+def _store_row(path: Path, key: str, row: Mapping[str, Any]) -> None:
+    from everybody.io_utils import atomic_write_text, json_dumps
+
+    try:
+        text = json_dumps({"key": key, "row": row})
+    except (TypeError, ValueError):
+        return  # not cached: the next run recomputes it
+    atomic_write_text(path, text)
 
 
 def _one_person(
