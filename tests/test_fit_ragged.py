@@ -98,8 +98,8 @@ def test_large_images_are_fitted_in_normalised_pixels(mixed):
 
 
 def test_priors_for_a_waist_cut_person():
-    """Without hips the torso's lean is held near upright; without legs, height and proportions
-    stay at the prior's mean; people with hips and legs get neither term."""
+    """Without hips the torso's lean is held near upright; without legs, the phenotypes stay at
+    the prior's mean; people with hips and legs get neither term."""
     import math
 
     import everybody as eb

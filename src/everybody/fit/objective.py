@@ -86,7 +86,7 @@ class LossWeights:
     theta: float = 30.0
     cam_scale: float = 1.0
     upright: float = 3000.0  # items without hips: torso pitch beyond UPRIGHT_TOLERANCE, radians^2
-    unseen_shape: float = 10.0  # items without legs: height and proportions held at the prior mean
+    unseen_shape: float = 10.0  # items without legs: the phenotypes held at the prior's mean
 
 
 @dataclass
@@ -155,9 +155,11 @@ class Objective:
         upright: the torso axis (mid-hip to mid-shoulder, camera frame) tilted towards or away from
         the camera by more than ``UPRIGHT_TOLERANCE`` costs the squared excess angle (radians);
         people in photos mostly stand or sit upright and cameras are mostly level, and nothing
-        else in the objective tells the lean when the hips are not seen. unseen_shape: the height
-        and proportions phenotypes (leg length, stature) held near the shape prior's mean,
-        squared distance in units of 0.05.
+        else in the objective tells the lean when the hips are not seen. unseen_shape: the
+        phenotypes held near the shape prior's mean, squared distance in units of 0.05: without
+        legs a photo shows head and shoulders, mostly clothed, and nothing of stature or leg
+        length, so the whole body shape stays close to the average adult (the demo portraits
+        came out 2.0-2.2 m tall at BMI 30-37 with height and proportions alone held).
         """
         out: dict[str, torch.Tensor] = {}
         if targets.hips_unseen is not None and bool(targets.hips_unseen.any()):
@@ -165,11 +167,9 @@ class Objective:
             pitch = torch.atan2(-up[:, 2], (-up[:, 1]).clamp_min(1e-6))
             excess = torch.relu(pitch.abs() - UPRIGHT_TOLERANCE)
             out["upright"] = torch.where(targets.hips_unseen, excess.square(), torch.zeros_like(excess))
-        names = list(getattr(self.body, "shape_names", []))
-        if targets.legs_unseen is not None and bool(targets.legs_unseen.any()) and {"height", "proportions"} <= set(names):
-            idx = [names.index("height"), names.index("proportions")]
-            mean = self.shape_prior.mean[idx]
-            d = ((shape[:, idx] - mean) / 0.05).square().sum(-1)
+        if targets.legs_unseen is not None and bool(targets.legs_unseen.any()):
+            mean = self.shape_prior.mean
+            d = ((shape[:, : mean.shape[0]] - mean) / 0.05).square().sum(-1)
             out["unseen_shape"] = torch.where(targets.legs_unseen, d, torch.zeros_like(d))
         return out
 
