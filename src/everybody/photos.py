@@ -168,13 +168,13 @@ def detect_photos(
     bad_inputs: list[dict[str, str]] = []
     named: list[Path] = []
     for p in inputs:  # a file input that is not named like a photo is one bad item, not a bad run
-        try:
-            collect_photos([p])
-            named.append(Path(p))
-        except PhotoError as e:
-            if not Path(p).is_file():
-                raise
-            bad_inputs.append({"source": str(p), "error": str(e)})
+        if Path(p).is_file():
+            try:
+                collect_photos([p])  # only checks the name; folders are walked once, below
+            except PhotoError as e:
+                bad_inputs.append({"source": str(p), "error": str(e)})
+                continue
+        named.append(Path(p))
     pairs = collect_photos(named) if named else []
     paths = [f for f, _ in pairs]
     stems = {f: s for f, s in pairs}

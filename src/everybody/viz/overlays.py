@@ -236,7 +236,7 @@ def save_fit_pictures(ds, stems, out, targets, theta, full_model, out_dir: str |
     out_dir.mkdir(parents=True, exist_ok=True)
     verts = out.vertices.detach().cpu()
     # the image's own intrinsics: targets.K is in fitting pixels when large images were scaled down
-    K = (targets.image_K() if hasattr(targets, "image_K") else targets.K).detach().cpu()
+    K = targets.image_K().detach().cpu()
     for b, stem in enumerate(stems):
         i = ds.index(stem)
         item = ds.item(i)
