@@ -13,6 +13,7 @@ from everybody.cli import app
 from everybody.data.synth import SynthConfig, generate
 from everybody.evaluate import evaluate
 from everybody.fit import FitConfig, PStepConfig, QStepConfig, fit_dataset
+from everybody.fit.recover import RecoveryConfig
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,8 @@ def tiny(tmp_path_factory):
 
 def _fast(method: str, shape: bool = True, schedule: str = "1P1Q") -> FitConfig:
     return FitConfig(method=method, shape_loss=shape, schedule=schedule,
-                     p_step=PStepConfig(iters=2, lr=1e-4, trainable="head"), q_step=QStepConfig(iters=2, lr=1e-2))  # fmt: skip
+                     p_step=PStepConfig(iters=2, lr=1e-4, trainable="head"), q_step=QStepConfig(iters=2, lr=1e-2),
+                     recovery=RecoveryConfig(iters=2))  # fmt: skip
 
 
 @pytest.mark.parametrize("method", ["regressor", "smplify", "eft", "omr"])

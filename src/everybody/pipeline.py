@@ -9,6 +9,8 @@
     OUT/measurements.json, OUT/measurements.csv, OUT/report.html
 
 Every stage resumes: photos already detected and people already fitted are skipped.
+While the detector runs, a background thread loads what the fit and the outputs need (the
+regressor, both Anny meshes, the warp kernels): on a 2-core CPU the two overlap.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ def fit_photos(
     wall time of each stage}``.
     """
     import time
+    from concurrent.futures import ThreadPoolExecutor
 
     from everybody.data import Dataset
     from everybody.viz.person import format_measurements_table, write_person_outputs
@@ -56,13 +59,17 @@ def fit_photos(
 
     out = Path(out_dir)
     data_dir = out / DATASET_SUBDIR
+    cfg = fit_config or FitConfig()
     t0 = time.perf_counter()
-    stats = detect_photos(inputs, data_dir, photo_config, progress=progress)
+    with ThreadPoolExecutor(1, thread_name_prefix="prefetch") as pool:
+        loaded = pool.submit(_prefetch, cfg, device, regressor)
+        stats = detect_photos(inputs, data_dir, photo_config, progress=progress)
+        regressor = loaded.result()
     t1 = time.perf_counter()
     if len(Dataset(data_dir)) == 0:
-        summary: dict[str, Any] = {"method": (fit_config or FitConfig()).method, "items": []}
+        summary: dict[str, Any] = {"method": cfg.method, "items": []}
     else:
-        summary = fit_dataset(data_dir, out, fit_config, regressor=regressor, batch_size=batch_size, device=device,
+        summary = fit_dataset(data_dir, out, cfg, regressor=regressor, batch_size=batch_size, device=device,
                               progress=progress, limit=limit)  # fmt: skip
     t2 = time.perf_counter()
     rows = write_person_outputs(data_dir, out, out, mesh_format=mesh_format, height_m=height_m, progress=progress)
@@ -71,3 +78,18 @@ def fit_photos(
     seconds = {"detect": t1 - t0, "fit": t2 - t1, "outputs": t3 - t2}
     return {"detect": stats, "fit": summary, "people": rows, "table": format_measurements_table(rows),
             "report": str(report), "seconds": {k: round(v, 3) for k, v in seconds.items()}}  # fmt: skip
+
+
+def _prefetch(cfg: FitConfig, device: str, regressor: torch.nn.Module | None) -> torch.nn.Module:
+    """Load the regressor (unless given), the fit's and the outputs' Anny meshes and the warp
+    kernels into this process's caches; returns the regressor."""
+    from everybody import regressor as reg
+    from everybody.body.anny import load_anny
+    from everybody.render import hard, soft
+
+    net = regressor if regressor is not None else reg.load_default(device=device)
+    body = load_anny(topology=cfg.loss_topology, device=device)
+    body.full()
+    soft.kernel_unavailable(torch.device(device))
+    hard.kernel_unavailable(torch.device(device))
+    return net

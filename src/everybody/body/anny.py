@@ -22,6 +22,15 @@ name (in [-1, 1]). The model is built with ``extrapolate_phenotypes=True``: insi
 [0, 1] it is exactly Anny; outside, each phenotype continues linearly along its
 nearest segment, so gradients never vanish at the borders (a clamp would zero them).
 Keep estimates inside [0, 1] with the shape prior (``everybody.priors``).
+
+Skinning
+--------
+Anny's warp kernel (``warp_lbs``) wins on large batches; for small ones (at most
+``DENSE_SKINNING_MAX_BATCH`` bodies, e.g. one photo being fitted) its per-call set-up dominates,
+and Anny's dense matrix-product skinning (``lbs``, the same weights) is faster per iteration.
+The adapter takes the dense one for small batches with gradients (fitting iterations) and the
+kernel otherwise, so data generation and evaluation (no gradients) are unchanged; the two agree
+to float rounding (about 1e-6 m).
 """
 
 from __future__ import annotations
@@ -58,6 +67,8 @@ UPRIGHT_ORIENT: tuple[float, float, float] = (np.pi / 2, 0.0, 0.0)
 
 _LOCK = threading.RLock()
 _ANNY_CACHE: dict[tuple, torch.nn.Module] = {}
+# Batches up to this size use Anny's dense skinning, larger ones its warp kernel (see "Skinning").
+DENSE_SKINNING_MAX_BATCH = 4
 
 
 def cache_dir() -> Path:
@@ -102,12 +113,22 @@ def _raw_anny(
                     extrapolate_phenotypes=True,
                     pose_parameterization="local-ref",
                 )
-            _ANNY_CACHE[base_key] = model.to(torch.float32).eval().requires_grad_(False)
+            _ANNY_CACHE[base_key] = _with_both_skinnings(model.to(torch.float32).eval().requires_grad_(False))
         if key not in _ANNY_CACHE:
             moved = copy.deepcopy(_ANNY_CACHE[base_key]).to(device=device, dtype=dtype)
             moved.faces = moved.faces.to(device)  # not a registered buffer in Anny
             _ANNY_CACHE[key] = moved
         return _ANNY_CACHE[key]
+
+
+def _with_both_skinnings(model: torch.nn.Module) -> torch.nn.Module:
+    """Give ``model`` both of Anny's skinning functions (``_skin_dense``, ``_skin_kernel``); the
+    dense one's weights become a buffer, so copies to other devices carry them."""
+    kernel = model._skinning_method  # Anny's default: its warp kernel
+    model.set_skinning_method("lbs")  # builds the dense (N, bones) weights buffer
+    model._skin_dense, model._skin_kernel = model._skinning_method, kernel
+    model._skinning_method = kernel
+    return model
 
 
 def anny_version() -> str:
@@ -210,7 +231,10 @@ class AnnyBody(BodyModel):
         check_inputs(self, pose, shape, transl)
         pheno, local = self._split_shape(shape)
         raw = self.raw
-        out = raw(self.bone_transforms(pose), phenotype_kwargs=pheno, local_changes_kwargs=local)
+        with _LOCK:  # the shared module's skinning function is chosen per call
+            dense = pose.shape[0] <= DENSE_SKINNING_MAX_BATCH and torch.is_grad_enabled()
+            raw._skinning_method = raw._skin_dense if dense else raw._skin_kernel
+            out = raw(self.bone_transforms(pose), phenotype_kwargs=pheno, local_changes_kwargs=local)
         verts = out["vertices"]
         if transl is not None:
             verts = verts + transl[:, None, :]

@@ -70,6 +70,13 @@ class Targets:
     def batch_size(self) -> int:
         return self.keypoints.shape[0]
 
+    def select(self, index: torch.Tensor) -> Targets:
+        """The items ``index`` (a (M,) long tensor; repeats allowed) as a batch of M."""
+        B = self.batch_size
+        kw = {k: (v.index_select(0, index.to(v.device)) if isinstance(v, torch.Tensor) and v.ndim and v.shape[0] == B
+                  else v) for k, v in self.__dict__.items()}  # fmt: skip
+        return Targets(**kw)
+
     def to(self, device: torch.device | str) -> Targets:
         kw = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.__dict__.items()}
         return Targets(**kw)
@@ -100,17 +107,24 @@ class RenderSettings:
 
 @dataclass
 class Objective:
-    """Evaluates L_2D + priors (+ L_shape) for Theta against ``Targets``; returns per-item terms."""
+    """Evaluates L_2D + priors (+ L_shape) for Theta against ``Targets``; returns per-item terms.
+
+    ``pose_prior`` ((B, J, 3) pose -> (B,)) and ``shape_prior`` ((B, S) shape -> (B,), with a
+    ``mean`` (S',) buffer of its mean shape) are injected for the body model in use; None gives
+    Anny's (``AnnyPosePrior``, ``AnnyShapePrior``). SMPL's are in ``everybody.priors_smpl``.
+    """
 
     body: BodyModel
     weights: LossWeights = field(default_factory=LossWeights)
     render: RenderSettings = field(default_factory=RenderSettings)
     kp_sigma: float = 100.0
+    pose_prior: torch.nn.Module | None = None
+    shape_prior: torch.nn.Module | None = None
 
     def __post_init__(self) -> None:
         ref = self.body.faces
-        self.pose_prior = AnnyPosePrior().to(ref.device)
-        self.shape_prior = AnnyShapePrior().to(ref.device)
+        self.pose_prior = (self.pose_prior if self.pose_prior is not None else AnnyPosePrior()).to(ref.device)
+        self.shape_prior = (self.shape_prior if self.shape_prior is not None else AnnyShapePrior()).to(ref.device)
 
     def terms(
         self,

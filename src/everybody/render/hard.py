@@ -21,6 +21,11 @@ Rules (all exact, evaluated in float64):
 * Culling is off by default (two-sided); ``cull_backfaces=True`` drops faces that wind
   clockwise as seen in the image (front faces wind counter-clockwise on screen, as for
   outward counter-clockwise meshes such as Anny and SMPL under the OpenCV camera).
+
+Backends: ``backend="torch"`` is the reference (face-pixel pairs as tensors, a scatter-min of
+64-bit keys); ``"kernel"`` walks each face's box in a warp kernel (``hard_kernel``; 10-40x
+faster on a photo-sized overlay), with the same rules up to float64 rounding on exact edges;
+``"auto"`` (the default) takes the kernel where warp runs and the reference otherwise.
 """
 
 from __future__ import annotations
@@ -28,6 +33,8 @@ from __future__ import annotations
 import torch
 
 from everybody.render import pairs as P
+
+_KERNEL_ERROR: dict[str, str | None] = {}  # device -> why the kernel cannot run there (None: it can)
 
 _FACE_BITS = 31  # face indices (into the batch-flat face list) live in the low bits of the z-buffer key
 
@@ -62,14 +69,18 @@ def rasterize(
     near: float = 1e-4,
     cull_backfaces: bool = False,
     chunk_pairs: int = 1 << 20,
+    backend: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Z-buffer rasterisation of a batch of meshes sharing one face list.
 
     pix: (B, N, 2) pixel positions; depth: (B, N) camera depth (> 0 in front); faces: (F, 3);
-    size: (H, W). Returns ``face_index`` (B, H, W) long (-1 = background),
-    ``bary`` (B, H, W, 3) perspective-correct barycentrics (0 on background) and
-    ``zbuf`` (B, H, W) depth (inf on background), in pix's dtype. Not differentiable.
+    size: (H, W); backend: "auto", "kernel" or "torch" (module docstring). Returns
+    ``face_index`` (B, H, W) long (-1 = background), ``bary`` (B, H, W, 3) perspective-correct
+    barycentrics (0 on background) and ``zbuf`` (B, H, W) depth (inf on background), in pix's
+    dtype. Not differentiable.
     """
+    if backend not in ("auto", "kernel", "torch"):
+        raise ValueError(f"backend: expected 'auto', 'kernel' or 'torch', got {backend!r}")
     H, W = P.check_mesh_inputs(pix, depth, faces, size)
     B, F = pix.shape[0], faces.shape[0]
     device, dtype = pix.device, pix.dtype
@@ -87,6 +98,12 @@ def rasterize(
         kx0, ky0, knx, kny = sel.x0, sel.y0, sel.nx, sel.ny
 
         etab, eown = _edge_table(kxy, kvid, sel.area)
+        if backend != "torch":
+            why = kernel_unavailable(pix.device)
+            if why is None:
+                return _rasterize_kernel(etab, eown, kz, sel, (B, H, W), F, dtype)
+            if backend == "kernel":
+                raise RuntimeError(f"rasterize(backend='kernel'): {why}")
         best = torch.full((npix,), torch.iinfo(torch.long).max, dtype=torch.long, device=device)
         results = []
         for f0, f1 in P.chunk_ranges(knx * kny, chunk_pairs):
@@ -128,6 +145,40 @@ def rasterize(
             bary_map.index_copy_(0, pw, bary.index_select(0, win).to(dtype))
             zbuf.index_copy_(0, pw, z32.index_select(0, win).to(dtype))
     return face_index.view(B, H, W), bary_map.view(B, H, W, 3), zbuf.view(B, H, W)
+
+
+def kernel_unavailable(device: torch.device) -> str | None:
+    """None where ``hard_kernel`` runs on ``device``, else why not. The first call per device
+    imports warp and compiles the kernel module (or loads it from warp's cache)."""
+    key = "cpu" if device.type == "cpu" else f"cuda:{device.index if device.index is not None else 0}"
+    if key not in _KERNEL_ERROR:
+        try:
+            from everybody.render import hard_kernel
+
+            hard_kernel.load(key)
+            _KERNEL_ERROR[key] = None
+        except Exception as e:  # noqa: BLE001 - no warp, no compiler for this device: the reference runs
+            _KERNEL_ERROR[key] = f"the warp kernel cannot run on {key}: {type(e).__name__}: {e}"
+    return _KERNEL_ERROR[key]
+
+
+def _rasterize_kernel(
+    etab: torch.Tensor,
+    eown: torch.Tensor,
+    kz: torch.Tensor,
+    sel: P.FaceSelection,
+    shape: tuple[int, int, int],
+    F: int,
+    dtype: torch.dtype,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    from everybody.render import hard_kernel
+
+    B, H, W = shape
+    win, bary, zbuf = hard_kernel.zbuffer(etab, eown, kz, sel.x0, sel.y0, sel.nx, sel.ny, sel.batch, shape)
+    hit = win != hard_kernel.NO_FACE
+    face_index = torch.full(win.shape, -1, dtype=torch.long, device=win.device)
+    face_index[hit] = torch.remainder(sel.keep.index_select(0, win[hit].long()), F)
+    return face_index.view(B, H, W), bary.to(dtype).view(B, H, W, 3), zbuf.to(dtype).view(B, H, W)
 
 
 def hard_part_labels(

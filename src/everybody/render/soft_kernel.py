@@ -59,10 +59,11 @@ automatic differentiation): the backward recomputes each pair instead of taping 
 
 from __future__ import annotations
 
-import threading
-
 import torch
 import warp as wp
+
+from everybody.render import warp_launch
+from everybody.render.warp_launch import arr, device_name, even, launch
 
 NUM_PARTS = 6
 # what a launch of ``_fwd_faces`` accumulates: the silhouette only; parts with a fixed exp
@@ -73,9 +74,6 @@ MODE_MAX = wp.constant(2)
 MODE_SECOND = wp.constant(3)
 _PLANE_AREA = wp.constant(1e-2)  # soft._PLANE_AREA
 _TINY = float(torch.finfo(torch.float32).tiny)
-
-if wp.config.log_level == wp.LOG_INFO:  # warp's default: no banner or module-load lines on stdout
-    wp.config.log_level = wp.LOG_WARNING
 
 # our own adjoints: no warp backward code is generated (halves the compile time)
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})
@@ -998,26 +996,9 @@ def _bwd_faces(
 
 # ----------------------------------------------------------------------------- torch side
 
-_LOAD_LOCK = threading.Lock()
-_LOADED: set[str] = set()
-
-
-def _device(t: torch.Tensor) -> str:
-    return "cpu" if t.device.type == "cpu" else f"cuda:{t.device.index or 0}"
-
-
 def load(device: str = "cpu") -> None:
     """Compile (first time on this machine) or load (from the kernel cache) the module."""
-    with _LOAD_LOCK:
-        if device not in _LOADED:
-            import sys
-
-            wp.load_module(sys.modules[__name__], device=device)
-            _LOADED.add(device)
-
-
-def _arr(t: torch.Tensor, dtype=None):
-    return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+    warp_launch.load(__name__, device)
 
 
 class KernelPlan:
@@ -1058,8 +1039,8 @@ class KernelPlan:
         K = self.n_faces
         if self.sel.keep.device.type != "cpu" or n < 2 or K < _MIN_SPLIT:
             return
-        self.even_faces = _even(K, n)
-        self.row_ranges = _even(self.batch * self.box[2], n)
+        self.even_faces = even(K, n)
+        self.row_ranges = even(self.batch * self.box[2], n)
         if self.batch < 2:
             return
         starts = torch.searchsorted(self.sel.batch, torch.arange(self.batch, device=self.sel.batch.device)).tolist()
@@ -1081,62 +1062,26 @@ class KernelPlan:
         part = self.part if self.part is not None else torch.zeros(1, dtype=torch.long, device=dev)
         i64 = wp.int64
         return [
-            _arr(self.q_lo),
-            _arr(self.q_hi),
-            _arr(sel.x0, i64),
-            _arr(sel.y0, i64),
-            _arr(sel.nx, i64),
-            _arr(sel.ny, i64),
-            _arr(sel.batch, i64),
-            _arr(part, i64),
-            _arr(pen.contiguous()),
+            arr(self.q_lo),
+            arr(self.q_hi),
+            arr(sel.x0, i64),
+            arr(sel.y0, i64),
+            arr(sel.nx, i64),
+            arr(sel.ny, i64),
+            arr(sel.batch, i64),
+            arr(part, i64),
+            arr(pen.contiguous()),
             has_pen,
         ]
 
     def table_args(self) -> list:
-        return [_arr(self.sel.x0, wp.int64), _arr(self.sel.y0, wp.int64), _arr(self.sgn), self.rs]
+        return [arr(self.sel.x0, wp.int64), arr(self.sel.y0, wp.int64), arr(self.sgn), self.rs]
 
     def table_fwd_args(self) -> list:
-        return [*self.table_args(), _arr(self.plane)]
+        return [*self.table_args(), arr(self.plane)]
 
 
-_POOL: list = [None, 0]  # a thread pool for CPU launches, and its size
 _MIN_SPLIT = 4096  # faces (or box rows) below which a CPU launch is not split
-
-
-def _pool(n: int):
-    from concurrent.futures import ThreadPoolExecutor
-
-    if _POOL[1] != n:
-        if _POOL[0] is not None:
-            _POOL[0].shutdown(wait=False)
-        _POOL[0], _POOL[1] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="soft-kernel"), n
-    return _POOL[0]
-
-
-def _launch(kernel, dim: int, inputs: list, dev: torch.device, ranges: list | None = None) -> None:
-    """Launch ``kernel`` over threads [0, dim) (its last argument, ``first``, offsets them).
-
-    On the CPU warp runs a launch on one thread; ``ranges`` [(first, count), ...] of threads
-    that touch disjoint memory are then run concurrently on a pool of torch's thread count
-    (warp releases the GIL while a kernel runs). CUDA: one launch on torch's current stream."""
-    if dev.type != "cpu":
-        wp.launch(kernel, dim=dim, inputs=[*inputs, 0], device=wp.device_from_torch(dev), stream=wp.stream_from_torch(dev))
-        return
-    if not ranges or len(ranges) < 2:
-        wp.launch(kernel, dim=dim, inputs=[*inputs, 0], device="cpu")
-        return
-    futures = [
-        _pool(len(ranges)).submit(wp.launch, kernel, dim=n, inputs=[*inputs, f0], device="cpu") for f0, n in ranges
-    ]
-    for fut in futures:
-        fut.result()
-
-
-def _even(total: int, parts: int) -> list[tuple[int, int]]:
-    """[(first, count)] cutting range(total) into ``parts`` near-equal pieces."""
-    cuts = [total * i // parts for i in range(parts + 1)]
-    return [(a, b - a) for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a]
 
 
 def classify(xy: torch.Tensor, zeta: torch.Tensor, plan: KernelPlan, with_parts: bool):
@@ -1144,7 +1089,7 @@ def classify(xy: torch.Tensor, zeta: torch.Tensor, plan: KernelPlan, with_parts:
     row, as ``soft._row_spans``) and the pixel classes (B * H * W,) int32: bits 0-5 the parts
     whose spans reach the pixel, bit 6 ``SOLID``."""
     dev = xy.device
-    load(_device(xy))
+    load(device_name(xy))
     K = plan.n_faces
     B, H, W = plan.batch, plan.H, plan.W
     table = torch.empty(26, K, dtype=torch.float32, device=dev)
@@ -1153,10 +1098,10 @@ def classify(xy: torch.Tensor, zeta: torch.Tensor, plan: KernelPlan, with_parts:
     if K:
         xy = xy.detach().contiguous()
         zeta = zeta.detach().contiguous()
-        _launch(_table_fwd, K, [_arr(xy), _arr(zeta), *plan.table_fwd_args(), _arr(table)], dev, plan.even_faces)
+        launch(_table_fwd, K, [arr(xy), arr(zeta), *plan.table_fwd_args(), arr(table)], dev, plan.even_faces)
         mode = MODE_ONE_PASS if with_parts else MODE_SIL
-        a_sp = [_arr(plan.roff, wp.int64), _arr(spans[0]), _arr(spans[1])]
-        _launch(_classify, K, [_arr(table), *plan.face_args(dev), mode, W, H * W, *a_sp, _arr(pmask)], dev,
+        a_sp = [arr(plan.roff, wp.int64), arr(spans[0]), arr(spans[1])]
+        launch(_classify, K, [arr(table), *plan.face_args(dev), mode, W, H * W, *a_sp, arr(pmask)], dev,
                 plan.face_ranges)  # fmt: skip
     return table, spans, pmask
 
@@ -1173,7 +1118,7 @@ class SoftRasterKernel(torch.autograd.Function):
     @staticmethod
     def forward(ctx, xy, zeta, plan: KernelPlan, gamma: float, with_parts: bool, one_pass: bool, offset: float):  # type: ignore[override]
         dev = xy.device
-        load(_device(xy))
+        load(device_name(xy))
         B, H, W = plan.batch, plan.H, plan.W
         HW = H * W
         xy = xy.detach().contiguous()
@@ -1189,17 +1134,17 @@ class SoftRasterKernel(torch.autograd.Function):
             wmax = torch.full((B * HW,), -float("inf"), dtype=torch.float32, device=dev)
         table, spans, pmask = classify(xy, zeta, plan, with_parts)
         if K:
-            args = [_arr(table), *plan.face_args(dev)]
-            a_pm = _arr(pmask)
-            a_sp = [_arr(plan.roff, wp.int64), _arr(spans[0]), _arr(spans[1])]
-            a_log, a_acc, a_wmax = _arr(logsum), _arr(acc), _arr(wmax)
+            args = [arr(table), *plan.face_args(dev)]
+            a_pm = arr(pmask)
+            a_sp = [arr(plan.roff, wp.int64), arr(spans[0]), arr(spans[1])]
+            a_log, a_acc, a_wmax = arr(logsum), arr(acc), arr(wmax)
             modes = [MODE_SIL] if not with_parts else ([MODE_ONE_PASS] if one_pass else [MODE_MAX, MODE_SECOND])
             for mode in modes:
-                _launch(_fwd_faces, K, [*args, mode, W, HW, inv_g, offset, *a_sp, a_pm, a_log, a_acc, a_wmax], dev,
+                launch(_fwd_faces, K, [*args, mode, W, HW, inv_g, offset, *a_sp, a_pm, a_log, a_acc, a_wmax], dev,
                         plan.face_ranges)  # fmt: skip
             y0, x0, nh, nw = plan.box
-            _launch(_finish, B * nh,
-                    [a_pm, a_log, a_acc, _arr(inv_total), int(with_parts), y0, x0, nh, nw, W, HW, _TINY], dev,
+            launch(_finish, B * nh,
+                    [a_pm, a_log, a_acc, arr(inv_total), int(with_parts), y0, x0, nh, nw, W, HW, _TINY], dev,
                     plan.row_ranges)  # fmt: skip
         ctx.plan = plan
         ctx.cfg = (inv_g, with_parts, one_pass, offset)
@@ -1232,17 +1177,17 @@ class SoftRasterKernel(torch.autograd.Function):
             fac = torch.empty(B * HW, dtype=torch.float32, device=dev)
         else:
             gbar = fac = torch.empty(1, dtype=torch.float32, device=dev)
-        a_pm, a_grad, a_gbar, a_fac, a_dlog = _arr(pmask), _arr(grad), _arr(gbar), _arr(fac), _arr(dlog)
+        a_pm, a_grad, a_gbar, a_fac, a_dlog = arr(pmask), arr(grad), arr(gbar), arr(fac), arr(dlog)
         y0, x0, nh, nw = plan.box
-        _launch(_bwd_pixels, B * nh,
-                [a_pm, a_grad, _arr(logsum), _arr(probs.reshape(-1)), _arr(inv_total), int(with_parts), y0, x0, nh, nw,
+        launch(_bwd_pixels, B * nh,
+                [a_pm, a_grad, arr(logsum), arr(probs.reshape(-1)), arr(inv_total), int(with_parts), y0, x0, nh, nw,
                  W, HW, a_gbar, a_fac, a_dlog], dev, plan.row_ranges)  # fmt: skip
         mode = MODE_SIL if not with_parts else (MODE_ONE_PASS if one_pass else MODE_SECOND)
         gtable = torch.empty_like(table)
-        _launch(_bwd_faces, K,
-                [_arr(table), *plan.face_args(dev), mode, W, HW, inv_g, offset,
-                 _arr(plan.roff, wp.int64), _arr(spans[0]), _arr(spans[1]),
-                 a_pm, a_grad, a_gbar, a_fac, a_dlog, _arr(wmax), _arr(gtable)], dev, plan.face_ranges)  # fmt: skip
-        _launch(_table_bwd, K, [_arr(xy), _arr(zeta), *plan.table_args(), _arr(gtable), _arr(dxy), _arr(dzeta)], dev,
+        launch(_bwd_faces, K,
+                [arr(table), *plan.face_args(dev), mode, W, HW, inv_g, offset,
+                 arr(plan.roff, wp.int64), arr(spans[0]), arr(spans[1]),
+                 a_pm, a_grad, a_gbar, a_fac, a_dlog, arr(wmax), arr(gtable)], dev, plan.face_ranges)  # fmt: skip
+        launch(_table_bwd, K, [arr(xy), arr(zeta), *plan.table_args(), arr(gtable), arr(dxy), arr(dzeta)], dev,
                 plan.even_faces)  # fmt: skip
         return dxy, dzeta, None, None, None, None, None
