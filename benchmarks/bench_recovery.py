@@ -53,6 +53,10 @@ def main() -> None:
     ap.add_argument("--poses", default="standard")
     ap.add_argument("--work", type=Path, default=None, help="where fits go (default: next to the split)")
     ap.add_argument("--save", action="store_true")
+    ap.add_argument("--starts", default=None, help="comma-separated recovery starts (default: RecoveryConfig's)")
+    ap.add_argument("--iters", type=int, default=None, help="Q-step iterations per start")
+    ap.add_argument("--every-item", action="store_true", help="refit every item, converged or not (tuning)")
+    ap.add_argument("--tag", default="on", help="name of the recovery run's fit directory")
     args = ap.parse_args()
     if args.seed in (1, 2):
         print("note: seeds 1 and 2 are the test seeds; tune on validation seeds only")
@@ -64,8 +68,15 @@ def main() -> None:
     work = args.work or data.parent / f"{data.name}-recovery"
     base = FitConfig()
     off = replace(base, recovery=replace(base.recovery, enabled=False))
+    rec = base.recovery
+    if args.starts:
+        rec = replace(rec, starts=tuple(args.starts.split(",")))
+    if args.iters:
+        rec = replace(rec, iters=args.iters)
+    if args.every_item:
+        rec = replace(rec, keypoint_residual=-1.0)
     s_off, r_off, t_off = _run(data, work / "off", off, args.batch)
-    s_on, r_on, t_on = _run(data, work / "on", base, args.batch)
+    s_on, r_on, t_on = _run(data, work / args.tag, replace(base, recovery=rec), args.batch)
 
     flags = {it["stem"]: it for it in s_off["items"] if it["status"] != "failed"}
     per_off = {it["stem"]: it for it in r_off["items"]}
@@ -83,7 +94,8 @@ def main() -> None:
     won = Counter(it.get("recovered_from") or "kept" for it in s_on["items"] if it["status"] != "failed"
                   and not flags.get(it["stem"], {}).get("converged", True))  # fmt: skip
     out = {
-        "benchmark": "recovery", "split": args.split, "seed": args.seed, "n": len(stems), "poses": args.poses,
+        "benchmark": "recovery", "recovery": {"starts": list(rec.starts), "iters": rec.iters,
+                                              "every_item": args.every_item}, "split": args.split, "seed": args.seed, "n": len(stems), "poses": args.poses,
         "flagged": int((~conv).sum()), "over_60mm": int(bad.sum()),
         "pa_mpjpe_flagged_mean": round(float(pa[~conv].mean()), 2) if (~conv).any() else None,
         "pa_mpjpe_converged_mean": round(float(pa[conv].mean()), 2) if conv.any() else None,

@@ -423,7 +423,7 @@ def test_anthropometry(world: dict, tmp_path: Path) -> None:
     assert np.isclose(a["bmi"][0].item(), a["mass_kg"][0].item() / height**2, rtol=1e-6)
     assert np.isclose(a["height_m"][1].item(), 1.1 * height, rtol=1e-4)
     assert np.isclose(a["mass_kg"][1].item(), 1.1**3 * 985.0 * data["_volume"], rtol=1e-3)
-    assert torch.isnan(a["waist_m"]).all()
+    assert "waist_m" not in a  # no waist loop: no waist measurement
     loop = np.nonzero(world["block"] == 0)[0][:12]
     mw = load_smpl(world["paths"]["npz"], waist_loop=loop.tolist())
     pts = v[loop]

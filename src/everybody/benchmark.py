@@ -1,7 +1,10 @@
 """The paper's comparison (Table 1 / Table 3 analogues) on synthetic splits with exact ground truth.
 
 Every method starts from the same shipped regressor. Datasets are made once and reused from
-``$EVERYBODY_CACHE/data/<split>-n<N>-s<seed>``; fits go next to them, one directory per method.
+``$EVERYBODY_CACHE/data/<split>-n<N>-s<seed>`` (``<split>-wide-n<N>-s<seed>`` for the wide pose and
+camera distribution, ``poses="wide"``); fits go next to them, one directory per method. Seeds:
+test 1 (obese) and 2 (standard), for both distributions; tune on validation seeds only (201 / 205
+obese, 202 / 204 standard).
 """
 
 from __future__ import annotations
@@ -35,14 +38,20 @@ TABLE3: tuple[tuple[str, str, bool, dict], ...] = (
 TABLE_KEYS = ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_torso", "pve_t_legs", "pve_t_arms", "pve_t_head", "miou")
 
 
-def dataset_dir(split: str, n: int, seed: int, root: Path | None = None, clean: bool = False) -> Path:
-    """Make (or reuse) a synthetic split; returns its directory."""
+def dataset_dir(
+    split: str, n: int, seed: int, root: Path | None = None, clean: bool = False, poses: str = "standard"
+) -> Path:
+    """Make (or reuse) a synthetic split; returns its directory. ``poses``: "standard" (today's
+    splits, ``<split>-n<N>-s<seed>``) or "wide" (``<split>-wide-n<N>-s<seed>``)."""
     from everybody.body.anny import cache_dir
-    from everybody.data.synth import SynthConfig, generate
+    from everybody.data.synth import POSE_DISTRIBUTIONS, SynthConfig, generate
 
+    if poses not in POSE_DISTRIBUTIONS:
+        raise ValueError(f"poses: expected one of {', '.join(POSE_DISTRIBUTIONS)}, got {poses!r}")
     root = root or cache_dir() / "data"
-    out = root / f"{split}-n{n}-s{seed}{'-clean' if clean else ''}"
-    generate(out, split=split, n=n, seed=seed, config=SynthConfig(clean=clean), progress=True)
+    tag = "" if poses == "standard" else f"-{poses}"
+    out = root / f"{split}{tag}-n{n}-s{seed}{'-clean' if clean else ''}"
+    generate(out, split=split, n=n, seed=seed, config=SynthConfig(clean=clean, poses=poses), progress=True)
     return out
 
 
@@ -68,15 +77,17 @@ def run_benchmark(
     root: Path | None = None,
     progress: bool = True,
     methods: list[str] | None = None,
+    poses: str = "standard",
 ) -> dict:
-    """Run every method of Table 1 (``study="methods"``) or Table 3 (``"iterations"``) and evaluate."""
+    """Run every method of Table 1 (``study="methods"``) or Table 3 (``"iterations"``) and evaluate
+    on a ``poses`` ("standard" | "wide") split."""
     from everybody import regressor as reg
     from everybody.evaluate import evaluate
 
     rows = TABLE1 if study == "methods" else TABLE3
     if methods:
         rows = tuple(r for r in rows if r[0] in methods)
-    data = dataset_dir(split, n, seed, root)
+    data = dataset_dir(split, n, seed, root, poses=poses)
     net = reg.load_default(device=device)
     base = base or FitConfig()
     results: dict[str, dict] = {}
@@ -93,14 +104,15 @@ def run_benchmark(
         row["sec_per_item"] = wall / max(n, 1)
         row["failures"] = len(ev["failures"])
         results[label] = row
-    return {"split": split, "n": n, "seed": seed, "study": study, "methods": results}
+    return {"split": split, "poses": poses, "n": n, "seed": seed, "study": study, "methods": results}
 
 
 def format_benchmark(res: dict) -> str:
     """Paper-style table: one row per method, metrics in mm (mIoU in [0, 1]) and seconds per image."""
     keys = (*TABLE_KEYS, "sec_per_item")
     head = f"{'method':<15}" + "".join(f"{k:>13}" for k in keys)
-    lines = [f"split={res['split']} n={res['n']} seed={res['seed']}", head, "-" * len(head)]
+    poses = res.get("poses", "standard")
+    lines = [f"split={res['split']} poses={poses} n={res['n']} seed={res['seed']}", head, "-" * len(head)]
     for label, row in res["methods"].items():
         cells = []
         for k in keys:
@@ -114,3 +126,142 @@ def save_json(res: dict, path: Path) -> None:
     from everybody.io_utils import atomic_write_json
 
     atomic_write_json(path, res)
+
+
+# ------------------------------------------------------------------------------------------ real data
+
+# Table 2 of the paper (Human3.6M, no part masks: no L_shape): iterations per step 20 vs 100.
+TABLE2: tuple[tuple[str, str, bool, dict], ...] = (
+    ("regressor", "regressor", False, {}),
+    ("smplify-20", "smplify", False, {"q_iters": 20}),
+    ("smplify-100", "smplify", False, {"q_iters": 100}),
+    ("eft-20", "eft", False, {"p_iters": 20}),
+    ("eft-100", "eft", False, {"p_iters": 100}),
+    ("omr-1P1Q", "omr", False, {"schedule": "1P1Q"}),
+    ("omr-5P4Q", "omr", False, {"schedule": "5P4Q"}),
+)
+REAL_TABLES: dict[str, tuple[tuple[str, str, bool, dict], ...]] = {"ssp3d": TABLE1, "h36m": TABLE2}
+REAL_KEYS: dict[str, tuple[str, ...]] = {
+    "ssp3d": ("pve_t", "pve_t_torso", "pve_t_legs", "pve_t_arms", "pve_t_head", "pa_mpjpe", "mpjpe", "fb_acc"),
+    "h36m": ("mpjpe", "pa_mpjpe"),
+}
+
+
+def keypoints3d_errors(fits_dir: Path, data_dir: Path) -> dict:
+    """MPJPE / PA-MPJPE (mm) of the fits' ``joints3d`` against the dataset's 3D keypoints annotation
+    extra (``keypoints3d``: 17 rows [x, y, z, v] COCO-17 metres, camera frame, as the Human3.6M reader
+    writes it); only labelled joints (v > 0) count, MPJPE after mid-hip alignment (items with both hips).
+    Returns {"n", "mean": {"mpjpe", "pa_mpjpe"}, "failures": [{"stem", "reason"}]}."""
+    import numpy as np
+    import torch
+
+    from everybody import metrics as M
+    from everybody.data import Dataset, read_fits
+
+    ds = Dataset(data_dir)
+    status = {it["stem"]: it for it in read_fits(fits_dir / "fits", check_files=False).items}
+    rows: dict[str, list[float]] = {"mpjpe": [], "pa_mpjpe": []}
+    failures = []
+    for i, stem in enumerate(ds.stems):
+        k3 = ds.extras(i)["annotation"].get("keypoints3d")
+        if k3 is None:
+            continue
+        entry = status.get(stem)
+        path = fits_dir / "fits" / f"{stem}.npz"
+        if entry is None or entry["status"] != "ok" or not path.is_file():
+            failures.append({"stem": stem, "reason": (entry or {}).get("error") or "no fit"})
+            continue
+        gt = np.asarray(k3, np.float64).reshape(17, 4)
+        with np.load(path) as z:
+            pred = np.asarray(z["joints3d"], np.float64)
+        vis = gt[:, 3] > 0
+        if vis.sum() < 3:
+            continue
+        p, g = torch.as_tensor(pred[vis])[None], torch.as_tensor(gt[vis, :3])[None]
+        rows["pa_mpjpe"].append(float(M.pa_mpjpe(p, g)[0]))
+        if vis[11] and vis[12]:
+            ph, gh = pred[11:13].mean(0), gt[11:13, :3].mean(0)
+            rows["mpjpe"].append(float(np.linalg.norm((pred[vis] - ph) - (gt[vis, :3] - gh), axis=1).mean() * 1000))
+    mean = {k: (float(np.mean(v)) if v else None) for k, v in rows.items()}
+    return {"n": len(rows["pa_mpjpe"]), "mean": mean, "failures": failures}
+
+
+def run_real_benchmark(
+    dataset: str,
+    root: Path,
+    work: Path,
+    base: FitConfig,
+    *,
+    convert_config=None,
+    batch_size: int = 32,
+    device: str = "cpu",
+    limit: int | None = None,
+    progress: bool = True,
+    methods: list[str] | None = None,
+) -> dict:
+    """The paper's table on real data: convert ``root`` (``everybody.convert``) into ``work/data``, fit
+    every row of Table 1 (``dataset="ssp3d"``) or Table 2 (``"h36m"``) from ``base``'s network and body
+    model into ``work/fits/<row>``, and evaluate (``evaluate`` on the gt npz for SSP-3D; the 3D keypoints
+    of the annotations for Human3.6M, whose SPIN npz has no camera). The conversion resumes; fits are
+    recomputed. ``convert_config``: a ``ConvertConfig`` (default: ``base``'s SMPL file for gt and, for
+    SSP-3D, the paper's PVE-T >= 22.5 mm subset)."""
+    from everybody.convert import ConvertConfig, convert
+    from everybody.evaluate import evaluate
+    from everybody.fit.setup import load_fit_models
+
+    if dataset not in REAL_TABLES:
+        raise ValueError(f"dataset {dataset!r}: the real-data tables are {', '.join(REAL_TABLES)}")
+    work = Path(work)
+    if convert_config is None:
+        smpl = Path(base.model_path) if base.model_path else None
+        convert_config = ConvertConfig(smpl_path=smpl, pvet_subset=dataset == "ssp3d" and smpl is not None)
+    data = work / "data"
+    report = convert(dataset, root, data, convert_config)
+    models = load_fit_models(base, device)  # loaded once, shared by every row
+    rows = REAL_TABLES[dataset]
+    if methods:
+        rows = tuple(r for r in rows if r[0] in methods)
+    results: dict[str, dict] = {}
+    n = None
+    for label, method, shape, over in rows:
+        cfg = _config(base, method, shape, over)
+        fits = work / "fits" / label
+        if fits.exists():
+            shutil.rmtree(fits)
+        t0 = time.perf_counter()
+        summary = fit_dataset(data, fits, cfg, models=models, batch_size=batch_size, device=device,
+                              progress=progress, limit=limit)  # fmt: skip
+        wall = time.perf_counter() - t0
+        n = len(summary["items"])
+        if dataset == "h36m":
+            ev = keypoints3d_errors(fits, data)
+            row = dict(ev["mean"])
+        else:
+            ev = evaluate(fits, data, device=device, progress=False)
+            row = {k: ev["mean"].get(k) for k in ev["mean"]}
+        row["sec_per_item"] = wall / max(n, 1)
+        row["failures"] = len(ev["failures"])
+        results[label] = row
+    return {"dataset": dataset, "root": str(root), "n": n or 0, "body_model": base.body_model,
+            "pose_prior": base.pose_prior, "converted": report.written + report.kept, "methods": results}  # fmt: skip
+
+
+def format_real_benchmark(res: dict) -> str:
+    """Table 1 (SSP-3D: PVE-T and its parts, PA-MPJPE, MPJPE, FB acc) or Table 2 (Human3.6M: MPJPE,
+    PA-MPJPE) layout, mm, one row per method, with seconds per image and failures."""
+    keys = (*REAL_KEYS[res["dataset"]], "sec_per_item", "failures")
+    head = f"{'method':<15}" + "".join(f"{k:>13}" for k in keys)
+    title = {"ssp3d": "Table 1 (SSP-3D)", "h36m": "Table 2 (Human3.6M)"}[res["dataset"]]
+    lines = [f"{title}: n={res['n']} body={res['body_model']} pose_prior={res['pose_prior']}", head, "-" * len(head)]
+    for label, row in res["methods"].items():
+        cells = []
+        for k in keys:
+            v = row.get(k)
+            if v is None:
+                cells.append(f"{'-':>13}")
+            elif k == "failures":
+                cells.append(f"{int(v):>13d}")
+            else:
+                cells.append(f"{v:>13.3f}" if k in ("fb_acc", "sec_per_item") else f"{v:>13.2f}")
+        lines.append(f"{label:<15}" + "".join(cells))
+    return "\n".join(lines)

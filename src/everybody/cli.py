@@ -104,14 +104,19 @@ def synth(
     kp_drop: float = typer.Option(None, help="probability of dropping a keypoint"),
     mask_noise: int = typer.Option(None, help="mask boundary noise radius in pixels"),
     batch: int = typer.Option(32, help="bodies per forward pass"),
+    poses: str = typer.Option(
+        "standard", help="standard (today's splits) | wide (sport, dance, floor poses; pitched, close, cut and occluded views)"
+    ),
 ) -> None:
     """Generate a synthetic dataset with exact ground truth (FORMAT.md layout)."""
     from dataclasses import fields, replace
 
-    from everybody.data.synth import SPLITS, SynthConfig, generate
+    from everybody.data.synth import POSE_DISTRIBUTIONS, SPLITS, SynthConfig, generate
 
     if split not in SPLITS:
         _fail(ValueError(f"--split {split!r}: expected one of {', '.join(SPLITS)}"))
+    if poses not in POSE_DISTRIBUTIONS:
+        _fail(ValueError(f"--poses {poses!r}: expected one of {', '.join(POSE_DISTRIBUTIONS)}"))
     _check_range("--n", n, 0, 10_000_000, "a number of items")
     _check_range("--seed", seed, 0, 2**63 - 1)
     _check_range("--size", size, 16, 4096, "an image side in pixels")
@@ -121,7 +126,7 @@ def synth(
     _check_range("--mask-noise", mask_noise, 0, 64, "a radius in pixels")
     cfg = SynthConfig()
     names = {f.name for f in fields(SynthConfig)}
-    over = {"image_size": size, "clean": clean, "batch_size": batch}
+    over = {"image_size": size, "clean": clean, "batch_size": batch, "poses": poses}
     for key, val in {"kp_jitter": kp_jitter, "kp_drop": kp_drop, "mask_noise": mask_noise}.items():
         if val is not None:
             over[key] = val
@@ -145,6 +150,9 @@ def train(
     init: str = typer.Option(None, help="start from this checkpoint's weights ('default': the shipped one)"),
     time_limit: float = typer.Option(None, help="stop after this many seconds of training (the schedule completes)"),
     max_steps: int = typer.Option(None, help="stop after this many steps in total (the schedule completes)"),
+    max_label_loss: str = typer.Option(None, "--max-label-loss", help="drop the mesh labels (datasets with a "
+                                       "labels.json from everybody label) whose label_loss exceeds X, or with pNN "
+                                       "those above the NN-th percentile of their dataset (e.g. p90)"),
     device: str = typer.Option("cpu"),
 ) -> None:
     """Train (or retrain) the proxy-input regressor on dataset directories."""
@@ -160,12 +168,19 @@ def train(
     _check_range("--seed", seed, 0, 2**63 - 1)
     _check_range("--time-limit", time_limit, 1e-3, None, "seconds")
     _check_range("--max-steps", max_steps, 1, None)
+    if max_label_loss is not None:
+        from everybody.fit.labels import parse_label_rule
+
+        try:
+            parse_label_rule(max_label_loss)
+        except ValueError as e:
+            _fail(e)
     device = _check_device(device)
     cfg = TrainConfig(data=[d for d in data.split(",") if d], out=str(out))
     names = {f.name for f in fields(TrainConfig)}
     over = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed, "device": device, "resume": resume,
             "init": init, "time_limit_s": time_limit,
-            "max_steps": max_steps}
+            "max_steps": max_steps, "max_label_loss": max_label_loss}
     try:
         cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None and k in names})
         path = run_train(cfg)
@@ -237,13 +252,21 @@ def fit(
     p_lr: float = typer.Option(None, help="P-step learning rate"),
     q_lr: float = typer.Option(None, help="Q-step learning rate"),
     batch: int = typer.Option(32, help="images per batch"),
-    checkpoint: Path = typer.Option(None, help="regressor checkpoint (default: the shipped one)"),
+    checkpoint: Path = typer.Option(None, help="regressor checkpoint (default: the shipped one); --body smpl: "
+                                    "a SPIN-layout checkpoint (required)"),
     device: str = typer.Option("cpu"),
     viz: bool = typer.Option(False, "--viz", help="write overlay and side-view pictures (datasets; photos always get them)"),
     limit: int = typer.Option(None, help="fit only the first N items of the dataset (>= 1)"),
     retry_failed: bool = typer.Option(True, "--retry-failed/--no-retry-failed",
                                       help="on a rerun, fit the items that failed before again"),
-    preset: str = typer.Option("anny", help="anny (tuned defaults) | paper (the supplement's exact settings)"),
+    preset: str = typer.Option(None, help="anny (tuned defaults) | paper (the supplement's exact settings) | smpl "
+                               "(paper, SMPL); default: anny, smpl with --body smpl"),
+    body: str = typer.Option("anny", "--body", help="body model: anny | smpl (needs --model-path, --checkpoint)"),
+    model_path: Path = typer.Option(None, "--model-path", help="--body smpl: SMPL model file (SMPL_NEUTRAL.pkl) or folder"),
+    gender: str = typer.Option("neutral", help="--body smpl: neutral | male | female"),
+    pose_prior: str = typer.Option("auto", "--pose-prior", help="auto (Anny's; l2 for SMPL) | l2 | vposer | gmm"),
+    vposer_path: Path = typer.Option(None, "--vposer-path", help="--pose-prior vposer: VPoser v2 folder or .ckpt"),
+    gmm_path: Path = typer.Option(None, "--gmm-path", help="--pose-prior gmm: SMPLify's gmm_08.pkl"),
     mesh_format: str = typer.Option("obj", help="photos: mesh files as obj | ply | glb (metres, Y up)"),
     height: float = typer.Option(None, help="photos: the person's true height in metres (fixes the scale)"),
     focal: float = typer.Option(None, help="photos: focal length in pixels (default: EXIF, else max(W, H))"),
@@ -274,7 +297,9 @@ def fit(
     _check_schedule(schedule)
     device = _check_device(device)
     try:
-        cfg = FitConfig.preset(preset, method=method, schedule=schedule, shape_loss=shape_loss)
+        cfg = FitConfig.preset(preset or ("smpl" if body == "smpl" else "anny"), method=method, schedule=schedule,
+                               shape_loss=shape_loss, **_body_options(body, model_path, gender, pose_prior, vposer_path,
+                                                                      gmm_path, checkpoint))  # fmt: skip
     except ValueError as e:
         _fail(e)
     if iters is not None:
@@ -287,14 +312,17 @@ def fit(
     if missing:
         _fail(FileNotFoundError(f"{missing[0]}: no such file or directory (expected a dataset directory or photos)"))
     is_dataset = len(inputs) == 1 and (inputs[0] / "annotations.json").is_file()
+    if body == "smpl" and not is_dataset:
+        _fail(ValueError("--body smpl: fits a dataset directory (everybody convert writes one); photos are fitted with Anny"))
     photo_cfg = None if is_dataset else _photo_config(focal, parts, max_people, 2048)
     try:
         from everybody.detect import MissingExtra
         from everybody.fit.omr import parse_schedule
 
         parse_schedule(schedule)
-        net = reg.load(checkpoint, device=device) if checkpoint else reg.load_default(device=device)
+        net = reg.load(checkpoint, device=device) if checkpoint and body != "smpl" else None  # photos: while detecting
         if is_dataset:
+            net = net or (None if body == "smpl" else reg.load_default(device=device))  # SMPL: cfg.checkpoint
             summary = fit_dataset(inputs[0], out, cfg, regressor=net, batch_size=batch, device=device, viz=viz,
                                   limit=limit, retry_failed=retry_failed)  # fmt: skip
         else:
@@ -314,6 +342,41 @@ def fit(
         typer.echo(f"report: {res['report']}")
     if bad:
         raise typer.Exit(1)
+
+
+def _body_options(body: str, model_path: Path | None, gender: str, pose_prior: str, vposer_path: Path | None,
+                  gmm_path: Path | None, checkpoint: Path | None) -> dict:  # fmt: skip
+    """FitConfig fields of --body / --model-path / --pose-prior ... (checked by ``fit.setup``); exits on a
+    combination that cannot work, naming the option."""
+    from everybody.fit.setup import BODY_MODELS, POSE_PRIORS
+
+    if body not in BODY_MODELS:
+        _fail(ValueError(f"--body {body!r}: expected one of {', '.join(BODY_MODELS)}"))
+    if pose_prior not in POSE_PRIORS:
+        _fail(ValueError(f"--pose-prior {pose_prior!r}: expected one of {', '.join(POSE_PRIORS)}"))
+    if gender not in ("neutral", "male", "female"):
+        _fail(ValueError(f"--gender {gender!r}: expected neutral, male or female"))
+    if body == "anny":
+        bad = [o for o, v in (("--model-path", model_path), ("--vposer-path", vposer_path), ("--gmm-path", gmm_path))
+               if v is not None] + (["--pose-prior " + pose_prior] if pose_prior not in ("auto", "anny") else [])  # fmt: skip
+        if bad:
+            _fail(ValueError(f"{bad[0]}: SMPL's files and priors need --body smpl"))
+        return {}
+    if model_path is None:
+        _fail(ValueError("--body smpl: needs --model-path (the SMPL model file, e.g. SMPL_NEUTRAL.pkl)"))
+    if checkpoint is None:
+        _fail(ValueError("--body smpl: needs --checkpoint (a SPIN-layout network, e.g. SPIN's model_checkpoint.pt)"))
+    if pose_prior == "vposer" and vposer_path is None:
+        _fail(ValueError("--pose-prior vposer: needs --vposer-path (VPoser v2 folder or .ckpt)"))
+    if pose_prior == "gmm" and gmm_path is None:
+        _fail(ValueError("--pose-prior gmm: needs --gmm-path (gmm_08.pkl)"))
+    for opt, v in (("--model-path", model_path), ("--checkpoint", checkpoint), ("--vposer-path", vposer_path),
+                   ("--gmm-path", gmm_path)):  # fmt: skip
+        if v is not None and not v.exists():
+            _fail(FileNotFoundError(f"{opt} {v}: no such file or directory"))
+    return {"body_model": "smpl", "model_path": str(model_path), "gender": gender, "pose_prior": pose_prior,
+            "vposer_path": None if vposer_path is None else str(vposer_path),
+            "gmm_path": None if gmm_path is None else str(gmm_path), "checkpoint": str(checkpoint)}  # fmt: skip
 
 
 def _report_fit(summary: dict, out: Path) -> int:
@@ -343,23 +406,61 @@ def label(
     device: str = typer.Option("cpu"),
     retry_failed: bool = typer.Option(True, "--retry-failed/--no-retry-failed",
                                       help="on a rerun, fit the items that failed before again"),
+    workers: int = typer.Option(None, "--workers", help="label on Ray: N workers of one thread each on a local "
+                                "Ray instance (with --ray-address: at most N shards at once; default: all its CPUs)"),
+    ray_address: str = typer.Option(None, "--ray-address", help="run on this existing Ray cluster (auto, HOST:6379 "
+                                    "or ray://HOST:10001; the pool must be at the same path on every node)"),
+    body: str = typer.Option("anny", "--body", help="body model: anny | smpl (needs --model-path, --checkpoint)"),
+    model_path: Path = typer.Option(None, "--model-path", help="--body smpl: SMPL model file or folder"),
+    gender: str = typer.Option("neutral", help="--body smpl: neutral | male | female"),
+    pose_prior: str = typer.Option("auto", "--pose-prior", help="auto (Anny's; l2 for SMPL) | l2 | vposer | gmm"),
+    vposer_path: Path = typer.Option(None, "--vposer-path", help="--pose-prior vposer: VPoser v2 folder or .ckpt"),
+    gmm_path: Path = typer.Option(None, "--gmm-path", help="--pose-prior gmm: SMPLify's gmm_08.pkl"),
+    checkpoint: Path = typer.Option(None, help="--body smpl: SPIN-layout checkpoint (required)"),
 ) -> None:
-    """Make mesh labels for a 2D-only dataset with OMR (then: everybody train --data train,OUT/dataset)."""
+    """Make mesh labels for a 2D-only dataset with OMR (then: everybody train --data train,OUT/dataset).
+
+    One process by default; on Ray with --workers N / --ray-address (the 'distributed' extra):
+    shards of --batch items, resumable, every label written once, failures recorded per item."""
+    from everybody.fit import label_ray as lr
     from everybody.fit.labels import label_pool
     from everybody.fit.run import FitConfig
 
     _check_range("--batch", batch, 1, 1024)
+    _check_range("--workers", workers, 1, 4096)
     _check_schedule(schedule)
     device = _check_device(device)
     if not (pool / "annotations.json").is_file():
         _fail(FileNotFoundError(f"{pool}: not a dataset directory (no annotations.json)"))
+    if body != "smpl" and checkpoint is not None:
+        _fail(ValueError("--checkpoint: label uses the shipped regressor with Anny; a SPIN checkpoint needs --body smpl"))
+    body_kw = _body_options(body, model_path, gender, pose_prior, vposer_path, gmm_path, checkpoint)
+    if body_kw and (workers is not None or ray_address is not None):
+        _fail(ValueError("--body smpl: labels in one process (drop --workers / --ray-address)"))
+    label_cfg = FitConfig.preset("smpl", schedule=schedule, shape_loss=shape_loss, **body_kw) if body_kw else \
+        FitConfig(schedule=schedule, shape_loss=shape_loss)  # fmt: skip
+    ray_cfg = None
+    if workers is not None or ray_address is not None:
+        if not lr.ray_available():
+            typer.echo(f"note: Ray is not installed: labelling in one process (for --workers / --ray-address: "
+                       f"{lr.INSTALL_HINT})", err=True)  # fmt: skip
+        elif device != "cpu":
+            _fail(ValueError(f"--device {device}: the Ray engine fits on CPUs; drop --workers to label on the GPU"))
+        else:
+            ray_cfg = lr.RayConfig(workers=workers, address=ray_address)
+    elif not lr.ray_available():
+        typer.echo(f"note: labelling in one process; to spread it over CPUs or a cluster: {lr.DISTRIBUTED_HINT}", err=True)
     try:
-        summary = label_pool(pool, out, FitConfig(schedule=schedule, shape_loss=shape_loss), batch_size=batch,
-                             device=device, retry_failed=retry_failed)  # fmt: skip
-    except (ValueError, OSError) as e:
+        summary = label_pool(pool, out, label_cfg, ray=ray_cfg,
+                             batch_size=batch, device=device, retry_failed=retry_failed)  # fmt: skip
+    except (ValueError, OSError, lr.MissingRay, lr.LabelEngineError) as e:
         _fail(e)
     except (RecursionError, OverflowError) as e:
         _deep_error(e, pool / "annotations.json")
+    run = summary.get("run", {})
+    if run.get("engine") == "ray" and run.get("items"):
+        typer.echo(f"Ray: {run['items']} items on {run['workers']} workers in {run['wall_s']:.1f} s "
+                   f"({run['items'] / max(run['wall_s'], 1e-9):.2f} labels/s; start-up {run['init_s']:.1f} s)")  # fmt: skip
     typer.echo(f"{summary['labeled']} labelled, {len(summary['dropped'])} dropped -> {out / 'dataset'}")
     for stem, why in list(summary.get("errors", {}).items())[:10]:
         typer.echo(f"  dropped {stem}: {why}")
@@ -406,20 +507,72 @@ def benchmark(
     batch: int = typer.Option(32),
     as_json: bool = typer.Option(False, "--json", help="print JSON"),
     device: str = typer.Option("cpu"),
+    poses: str = typer.Option("standard", help="standard | wide: the split's pose and camera distribution"),
+    dataset: str = typer.Option(None, "--dataset", help="real data instead of a synthetic split: ssp3d (Table 1) | "
+                                "h36m (Table 2, SPIN's npz); needs --root, --model-path, --checkpoint"),
+    root: Path = typer.Option(None, "--root", help="--dataset: the dataset's folder in its own layout"),
+    work: Path = typer.Option(None, "--work", help="--dataset: where the converted data and fits go "
+                              "(default $EVERYBODY_CACHE/real/<dataset>)"),
+    limit: int = typer.Option(None, help="--dataset: fit only the first N items"),
+    body: str = typer.Option("smpl", "--body", help="--dataset: body model (smpl)"),
+    model_path: Path = typer.Option(None, "--model-path", help="--dataset: SMPL model file or folder"),
+    gender: str = typer.Option("neutral", help="--dataset: SMPL gender of the fits"),
+    pose_prior: str = typer.Option("auto", "--pose-prior", help="--dataset: auto (l2) | l2 | vposer | gmm"),
+    vposer_path: Path = typer.Option(None, "--vposer-path", help="--pose-prior vposer: VPoser v2 folder or .ckpt"),
+    gmm_path: Path = typer.Option(None, "--gmm-path", help="--pose-prior gmm: SMPLify's gmm_08.pkl"),
+    checkpoint: Path = typer.Option(None, help="--dataset: SPIN-layout checkpoint (the base network)"),
 ) -> None:
-    """Run all methods from the shipped regressor on a synthetic split and print the paper-style table."""
+    """Run all methods from the shipped regressor on a synthetic split and print the paper-style table;
+    with --dataset, the paper's Table 1 (SSP-3D) or Table 2 (Human3.6M) from a SPIN network and SMPL."""
     from everybody.benchmark import format_benchmark, run_benchmark
+    from everybody.data.synth import POSE_DISTRIBUTIONS
+
+    if dataset is not None:
+        _real_benchmark(dataset, root, work, limit, batch, device, as_json,
+                        _body_options(body, model_path, gender, pose_prior, vposer_path, gmm_path, checkpoint))  # fmt: skip
+        return
 
     if study not in ("methods", "iterations"):
         _fail(ValueError(f"--study {study!r}: expected 'methods' or 'iterations'"))
+    if poses not in POSE_DISTRIBUTIONS:
+        _fail(ValueError(f"--poses {poses!r}: expected one of {', '.join(POSE_DISTRIBUTIONS)}"))
     _check_range("--n", n, 1, 100_000)
     _check_range("--batch", batch, 1, 1024)
     device = _check_device(device)
     try:
-        res = run_benchmark(split, n, seed, study=study, batch_size=batch, device=device, progress=not as_json)
+        res = run_benchmark(
+            split, n, seed, study=study, batch_size=batch, device=device, progress=not as_json, poses=poses
+        )
     except (ValueError, OSError) as e:
         _fail(e)
     typer.echo(json.dumps(res, indent=1) if as_json else format_benchmark(res))
+
+
+def _real_benchmark(dataset: str, root: Path | None, work: Path | None, limit: int | None, batch: int, device: str,
+                    as_json: bool, body_kw: dict) -> None:  # fmt: skip
+    """``everybody benchmark --dataset``: convert + fit every method + eval, printed as the paper's table."""
+    from everybody.benchmark import REAL_TABLES, format_real_benchmark, run_real_benchmark
+    from everybody.fit.run import FitConfig
+
+    if dataset not in REAL_TABLES:
+        _fail(ValueError(f"--dataset {dataset!r}: expected one of {', '.join(REAL_TABLES)}"))
+    if not body_kw:
+        _fail(ValueError("--dataset: the paper's real-data tables are SMPL fits (--body smpl)"))
+    if root is None or not root.is_dir():
+        _fail(FileNotFoundError(f"--root {root}: the {dataset} folder is needed (no such directory)"))
+    _check_range("--limit", limit, 1, None)
+    _check_range("--batch", batch, 1, 1024)
+    device = _check_device(device)
+    if work is None:
+        from everybody.body.anny import cache_dir
+
+        work = cache_dir() / "real" / dataset
+    try:
+        res = run_real_benchmark(dataset, root, work, FitConfig.preset("smpl", **body_kw), batch_size=batch,
+                                 device=device, limit=limit, progress=not as_json)  # fmt: skip
+    except (ValueError, OSError) as e:
+        _fail(e)
+    typer.echo(json.dumps(res, indent=1) if as_json else format_real_benchmark(res))
 
 
 @app.command()
@@ -432,6 +585,66 @@ def demo(
 
     _check_range("--n", n, 1, 10_000)
     run_demo(out, n)
+
+
+@app.command(name="convert")
+def convert_cmd(
+    dataset: str = typer.Argument(..., help="ssp3d | 3dpw | h36m | lsp | mpii | coco"),
+    root: Path = typer.Argument(..., help="the dataset's folder, in its own layout"),
+    out: Path = typer.Option(..., "--out", help="FORMAT.md dataset directory to write (resumed if present)"),
+    model_path: Path = typer.Option(None, help="SMPL model file or folder: also write gt/ (SSP-3D, 3DPW)"),
+    annotations: Path = typer.Option(None, help="annotation file if not at its default place (SPIN npz, COCO json)"),
+    split: str = typer.Option(None, help="3DPW train|validation|test|all (default test); COCO image folder"),
+    pvet_subset: bool = typer.Option(False, "--pvet-subset", help="SSP-3D: keep PVE-T >= --pvet-min-mm (needs SMPL)"),
+    pvet_min_mm: float = typer.Option(22.5, help="SSP-3D subset threshold, mm from the mean shape"),
+    segmentation: Path = typer.Option(None, help="LSP: UP-3D (UPi-S1h) segmentation folder"),
+    segmentation_kind: str = typer.Option("parts", help="LSP: parts | silhouette"),
+    frame_stride: int = typer.Option(1, help="3DPW: keep every n-th frame"),
+    min_confidence: float = typer.Option(0.0, help="SSP-3D/3DPW: keypoints with confidence <= this are unlabelled"),
+    min_keypoints: int = typer.Option(1, help="COCO: fewest labelled keypoints of a kept person"),
+    any_limbs: bool = typer.Option(False, "--any-limbs", help="COCO: do not require all 12 limb joints (SPIN's rule)"),
+    limit: int = typer.Option(None, help="convert at most this many items"),
+    hardlink: bool = typer.Option(False, "--hardlink", help="hard-link images instead of copying them"),
+    as_json: bool = typer.Option(False, "--json", help="print the report as JSON"),
+) -> None:
+    """Write a FORMAT.md dataset from SSP-3D, 3DPW, Human3.6M / MPII (SPIN npz), LSP(-extended) or COCO."""
+    from everybody.convert import CONVERTERS, REPORT_FILE, ConvertConfig, convert
+
+    if dataset not in CONVERTERS:
+        _fail(ValueError(f"dataset {dataset!r}: expected one of {', '.join(CONVERTERS)}"))
+    _check_range("--frame-stride", frame_stride, 1, 1_000_000)
+    _check_range("--limit", limit, 0, 10**12)
+    _check_range("--pvet-min-mm", pvet_min_mm, 0.0, 1000.0)
+    _check_range("--min-confidence", min_confidence, 0.0, 1.0)
+    _check_range("--min-keypoints", min_keypoints, 0, 17)
+    if segmentation_kind not in ("parts", "silhouette"):
+        _fail(ValueError(f"--segmentation-kind {segmentation_kind!r}: expected 'parts' or 'silhouette'"))
+    config = ConvertConfig(
+        link="hardlink" if hardlink else "copy", min_confidence=min_confidence, limit=limit, smpl_path=model_path,
+        annotations=annotations, split=split, frame_stride=frame_stride, pvet_subset=pvet_subset,
+        pvet_min_mm=pvet_min_mm, segmentation=segmentation, segmentation_kind=segmentation_kind,
+        min_keypoints=min_keypoints, coco_limbs_required=not any_limbs,
+    )  # fmt: skip
+    try:
+        report = convert(dataset, root, out, config)
+    except (ValueError, OSError) as e:
+        _fail(e)
+    except (RecursionError, OverflowError) as e:
+        _deep_error(e, root)
+    if as_json:
+        typer.echo(json.dumps(report.to_json(), indent=1))
+    else:
+        typer.echo(
+            f"{dataset}: wrote {report.written} items ({report.kept} already there) to {out}; "
+            f"{len(report.skipped)} skipped, {len(report.warnings)} warnings, gt: {report.gt} "
+            f"(details in {out / REPORT_FILE})"
+        )
+        for w in report.warnings[:10]:
+            typer.echo(f"  warning: {w}", err=True)
+        for s in report.skipped[:10]:
+            typer.echo(f"  skipped {s['item']}: {s['reason']}", err=True)
+    if report.written + report.kept == 0:
+        raise typer.Exit(1)
 
 
 def main() -> None:

@@ -236,6 +236,16 @@ def _read_summary(fits: Path) -> tuple[str | None, dict[str, dict[str, Any]]]:
     return res.method, {it["stem"]: it for it in res.items}
 
 
+def _fit_setting(fits: Path, key: str) -> Any:
+    """One of the fits' settings (summary.json), or None when absent or unreadable."""
+    from everybody.data import read_fits
+
+    try:
+        return read_fits(fits, check_files=False).settings.get(key) if (fits / "summary.json").is_file() else None
+    except Exception:  # noqa: BLE001 - a summary that cannot be read is reported by _read_summary
+        return None
+
+
 def check_output_path(path: str | Path, inputs: Sequence[str | Path]) -> Path:
     """Refuse an output file that is a directory, lies inside one of ``inputs`` (the dataset and
     fit directories) or cannot be written; raises ValueError naming it. Call before the work."""
@@ -303,11 +313,13 @@ class _State:
 
 
 class _Models:
-    """Body models loaded per ``body_model`` id (None when an id cannot be loaded)."""
+    """Body models loaded per ``body_model`` id (None when an id cannot be loaded); SMPL ids load
+    from ``smpl_path`` (the user's licensed file or folder), without which they cannot load."""
 
-    def __init__(self, device: torch.device, state: _State) -> None:
+    def __init__(self, device: torch.device, state: _State, smpl_path: str | Path | None = None) -> None:
         self.device = device
         self.state = state
+        self.smpl_path = smpl_path
         self.cache: dict[str, Any] = {}
 
     def get(self, model_id: str, num_vertices: int) -> Any | None:
@@ -315,7 +327,8 @@ class _Models:
             from everybody.body import load_for_id
 
             try:
-                self.cache[model_id] = load_for_id(model_id, device=self.device)
+                extra = {"model_path": self.smpl_path} if model_id.startswith("smpl") and self.smpl_path else {}
+                self.cache[model_id] = load_for_id(model_id, device=self.device, **extra)
             except Exception as e:  # unknown family, missing SMPL file, ...
                 self.state.warn(f"body_model {model_id!r} cannot be loaded ({type(e).__name__}: {e})")
                 self.cache[model_id] = None
@@ -462,8 +475,12 @@ def evaluate(
     batch_size: int = 32,
     progress: bool = True,
     camera: Literal["gt", "fit"] = "gt",
+    smpl_path: str | Path | None = None,
 ) -> dict[str, Any]:
     """Compare ``fits_dir`` (holding ``fits/`` or being it) with the dataset ``gt_dir``; see the module doc.
+
+    ``smpl_path``: the SMPL model file or folder for SMPL meshes' parts (per-part PVE-T, masks);
+    default: the ``model_path`` the fits were made with (their summary's settings), if any.
 
     Returns ``{"n", "n_gt", "failures": [{"stem", "reason"}], "mean", "median", "pooled", "items",
     "method", "warnings"}``; ``mean``/``median`` map every key of ``METRIC_KEYS`` (plus the
@@ -479,6 +496,7 @@ def evaluate(
         raise DataFileNotFound(gt_dir, None, "dataset directory not found")
     fits = resolve_fits_dir(fits_dir)
     method, summary = _read_summary(fits)
+    smpl_path = smpl_path or _fit_setting(fits, "model_path")
     dev = torch.device(device)
     view = _EvalDataset(gt_dir)
     ds = view.ds
@@ -490,7 +508,7 @@ def evaluate(
     state.failures.extend(view.failures)
     if not summary:
         state.warn(f"{fits / 'summary.json'}: missing or empty; failures come from missing fit files only")
-    models = _Models(dev, state)
+    models = _Models(dev, state, smpl_path)
     bar = None
     if progress:
         try:

@@ -41,6 +41,12 @@ __all__ = [
     "load_vposer_state_dict",
     "SafeUnpickler",
     "safe_load_npz",
+    "SMPL_POSE_PRIORS",
+    "BodyPoseL2Prior",
+    "VPoserPosePrior",
+    "GMMEnergyPrior",
+    "BetasPrior",
+    "load_smpl_pose_prior",
 ]
 
 VPOSER_LATENT_DIM = 32
@@ -460,3 +466,81 @@ class VPoserPrior(nn.Module):
         if self.encoder is None:
             raise RuntimeError("VPoserPrior.encode: this prior was loaded without the VPoser encoder")
         return self.encoder(body_pose)[0]
+
+
+# --------------------------------------------------------------------------------------------- objective
+
+
+SMPL_POSE_PRIORS: tuple[str, ...] = ("l2", "vposer", "gmm")
+
+
+class BodyPoseL2Prior(nn.Module):
+    """Zero-mean Gaussian on the SMPL body pose: sum of squared axis-angles of joints 1..23 (radians^2),
+    the global orientation free; forward((B, 24, 3)) -> (B,). The prior when no VPoser / GMM file is given."""
+
+    def forward(self, pose: torch.Tensor) -> torch.Tensor:
+        return pose[:, 1:].square().sum((-1, -2))
+
+
+class VPoserPosePrior(nn.Module):
+    """The paper's L_theta for a pose optimised directly: ||z||^2 with z the VPoser v2 encoder's latent
+    mean of the body pose (SMPL joints 1..21; root and hands free); forward((B, 24, 3)) -> (B,).
+
+    The fit optimises axis-angles (one Theta for every method), so z comes from the encoder rather
+    than being the optimised variable; the checkpoint must hold ``encoder_net.*`` (V02_05 does)."""
+
+    def __init__(self, vposer: VPoserPrior) -> None:
+        super().__init__()
+        if vposer.encoder is None:
+            raise PriorFileError("VPoser prior: loaded without 'encoder_net.*'; the pose prior needs the encoder")
+        self.vposer = vposer.eval()
+
+    def forward(self, pose: torch.Tensor) -> torch.Tensor:
+        z = self.vposer.encode(pose[:, 1 : 1 + VPOSER_NUM_JOINTS])
+        return self.vposer(z)
+
+
+class GMMEnergyPrior(nn.Module):
+    """SMPLify's GMM energy (``GMMPosePrior``) less its least constant, so the prior is >= 0 and 0 at the
+    mean of the most probable component (the same gradient); forward((B, 24, 3)) -> (B,)."""
+
+    def __init__(self, gmm: GMMPosePrior) -> None:
+        super().__init__()
+        self.gmm = gmm
+        self.register_buffer("offset", gmm.component_const.min().detach().clone())
+
+    def forward(self, pose: torch.Tensor) -> torch.Tensor:
+        return self.gmm(pose) - self.offset
+
+
+class BetasPrior(nn.Module):
+    """SMPL shape prior: ||beta||^2 (betas are unit-variance PCA coefficients); forward((B, 10)) -> (B,).
+    ``mean`` (10,) zeros: SMPL's mean shape (read by the objective's prior for items without legs)."""
+
+    def __init__(self, num_betas: int = 10) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(num_betas))
+
+    def forward(self, shape: torch.Tensor) -> torch.Tensor:
+        return (shape - self.mean).square().sum(-1)
+
+
+def load_smpl_pose_prior(kind: str, path: str | Path | None = None) -> nn.Module:
+    """The fitting objective's SMPL pose prior: "l2" (no file), "vposer" (a VPoser v2 checkpoint file,
+    or a folder holding one ``*.ckpt``, e.g. V02_05's ``snapshots/``) or "gmm" (``gmm_08.pkl``)."""
+    if kind not in SMPL_POSE_PRIORS:
+        raise ValueError(f"pose prior {kind!r}: expected one of {', '.join(SMPL_POSE_PRIORS)}")
+    if kind == "l2":
+        return BodyPoseL2Prior()
+    if path is None:
+        raise ValueError(f"pose prior {kind!r}: needs its file (--{kind}-path)")
+    path = Path(path).expanduser()
+    if kind == "gmm":
+        return GMMEnergyPrior(GMMPosePrior.load(path))
+    if path.is_dir():
+        found = sorted(path.glob("*.ckpt")) or sorted(path.glob("snapshots/*.ckpt"))
+        if not found:
+            raise FileNotFoundError(f"{path}: no VPoser checkpoint (*.ckpt, or snapshots/*.ckpt) in this folder")
+        path = found[-1]
+    vposer = VPoserPrior.load(path, with_encoder=True)  # errors name the file and the key
+    return VPoserPosePrior(vposer)

@@ -35,6 +35,6 @@ def load_for_id(model_id: str, **kwargs: Any) -> BodyModel:
     family, _, topology = model_id.partition("/")
     if family.startswith("anny"):
         return load("anny", topology=topology or "anny", **kwargs)
-    if family.startswith("smpl"):
-        return load("smpl", **kwargs)
+    if family.startswith("smpl"):  # "smpl/<gender>": kwargs need model_path (the user's file or folder)
+        return load("smpl", **{"gender": topology or "neutral", **kwargs})
     raise ValueError(f"body_model {model_id!r}: unknown model family")

@@ -391,3 +391,47 @@ def flip(kps: T, fmt: str, width: float | None = None) -> T:
         x = width - out[..., 0]
         out[..., 0] = x * present if present is not None else x
     return out  # type: ignore[return-value]
+
+
+# ----------------------------------------------------------------------------------------------
+# Dataset joint orders used by ``everybody convert`` (appended; same conventions as above)
+# ----------------------------------------------------------------------------------------------
+
+# SPIN's 24 "ground-truth" joints (nkolot/SPIN constants.JOINT_NAMES[25:]), the order of the
+# ``part`` (24, 3) and ``S`` (24, 4) arrays of SPIN's dataset npz files (H36M, MPII, LSP, COCO).
+SPIN24_NAMES: tuple[str, ...] = (
+    "right_ankle",
+    "right_knee",
+    "right_hip",
+    "left_hip",
+    "left_knee",
+    "left_ankle",
+    "right_wrist",
+    "right_elbow",
+    "right_shoulder",
+    "left_shoulder",
+    "left_elbow",
+    "left_wrist",
+    "upper_neck",  # SPIN "Neck (LSP)"
+    "head_top",  # SPIN "Top of Head (LSP)"
+    "pelvis",  # SPIN "Pelvis (MPII)"
+    "thorax",  # SPIN "Thorax (MPII)"
+    "spine",  # SPIN "Spine (H36M)"
+    "jaw",  # SPIN "Jaw (H36M)"
+    "head",  # SPIN "Head (H36M)" (centre of the head)
+    "nose",
+    "left_eye",
+    "right_eye",
+    "left_ear",
+    "right_ear",
+)
+
+# OpenPose COCO-18 order (native: Nose, Neck, RShoulder, ..., LEar): BODY_25 without MidHip and
+# the feet. 3DPW's ``poses2d`` (F, 3, 18) use it.
+OPENPOSE18_NAMES: tuple[str, ...] = tuple(n for n in BODY25_NAMES[:19] if n != "mid_hip")
+
+for _key, _names in (("spin24", SPIN24_NAMES), ("openpose18", OPENPOSE18_NAMES)):
+    FORMATS[_key] = _names
+    FLIP_INDICES[_key] = _flip_indices_of(_names)
+_ALIASES.update({"spin": "spin24", "spin-24": "spin24", "coco18": "openpose18", "openpose-18": "openpose18",
+                 "3dpw": "openpose18"})  # fmt: skip

@@ -515,7 +515,8 @@ class SMPLBody(BodyModel):
     def anthropometry(self, shape: torch.Tensor) -> dict[str, torch.Tensor]:
         """Rest-pose measurements of (B, 10) betas, each (B,): height_m (extent along Y, the up axis),
         mass_kg (mesh volume x 985 kg/m^3; the mesh must be closed), bmi (kg/m^2), waist_m
-        (perimeter of ``waist_loop`` in the rest pose; NaN when the model has none)."""
+        (perimeter of ``waist_loop`` in the rest pose; only when the model has one: FORMAT.md's
+        anthropometry is optional per key, and a fit file holds finite values only)."""
         v = self.shaped(shape)
         height = v[..., 1].amax(-1) - v[..., 1].amin(-1)
         tri = v[:, self.faces]  # (B, F, 3, 3)
@@ -523,12 +524,11 @@ class SMPLBody(BodyModel):
             (-1, -2)
         ).abs() / 6.0
         mass = DENSITY_KG_M3 * volume
-        if self.waist_loop is None:
-            waist = torch.full_like(height, float("nan"))
-        else:
+        out = {"height_m": height, "mass_kg": mass, "bmi": mass / height**2}
+        if self.waist_loop is not None:
             loop = v[:, self.waist_loop]
-            waist = (loop - loop.roll(1, dims=1)).norm(dim=-1).sum(-1)
-        return {"height_m": height, "waist_m": waist, "mass_kg": mass, "bmi": mass / height**2}
+            out["waist_m"] = (loop - loop.roll(1, dims=1)).norm(dim=-1).sum(-1)
+        return out
 
 
 def load_smpl(

@@ -33,6 +33,11 @@ symmetric arms). The root rotation is ``upright_orient`` composed with the pelvi
 stands upright facing an OpenCV camera, so a view rotation (``view_rotation``: yaw about the
 vertical camera axis, then mild pitch and roll) composes on the left: ``R_root = R_view R_root``.
 
+This is the "standard" distribution of every split made today (``SynthConfig(poses="standard")``,
+including the test splits). ``poses_wide.WidePoseSampler`` subclasses ``PoseSampler`` for the
+"wide" distribution (fifteen families, wider limits and views); the class attributes
+``families``, ``num_uniforms``, ``limits`` and ``sticky_family`` are what it overrides.
+
 Self-intersection
 -----------------
 ``PoseSampler.self_intersecting`` rejects gross interpenetration on the posed mesh: query points
@@ -88,13 +93,15 @@ class PoseConfig:
     penetration_tol_m: float = 0.02
     min_penetrating_points: int = 2
     max_rounds: int = 8
+    families: tuple[str, ...] = FAMILIES  # the sampler's family names (poses_wide.WIDE_FAMILIES there)
 
     def __post_init__(self) -> None:
         w = tuple(float(x) for x in self.family_weights)
-        if len(w) != len(FAMILIES) or min(w) < 0 or sum(w) <= 0:
+        fams = tuple(self.families)
+        if len(w) != len(fams) or min(w) < 0 or sum(w) <= 0:
             raise ValueError(
-                f"PoseConfig.family_weights: expected {len(FAMILIES)} non-negative weights "
-                f"({', '.join(FAMILIES)}) with a positive sum, got {self.family_weights}"
+                f"PoseConfig.family_weights: expected {len(fams)} non-negative weights "
+                f"({', '.join(fams)}) with a positive sum, got {self.family_weights}"
             )
         if self.yaw_range[0] > self.yaw_range[1]:
             raise ValueError(f"PoseConfig.yaw_range: expected lo <= hi, got {self.yaw_range}")
@@ -197,10 +204,25 @@ def _mirror(rv: Tensor) -> Tensor:
 
 
 class PoseSampler:
-    """Turns uniforms into plausible Anny poses (B, 22, 3); see the module docstring."""
+    """Turns uniforms into plausible Anny poses (B, 22, 3); see the module docstring.
+
+    Class attributes (overridden by ``poses_wide.WidePoseSampler``): ``families`` (names, in the
+    order of ``PoseConfig.family_weights``), ``num_uniforms`` (uniforms per candidate pose),
+    ``limits`` (anatomical limits in degrees).
+    """
+
+    families: tuple[str, ...] = FAMILIES
+    num_uniforms: int = NUM_POSE_UNIFORMS
+    limits: dict[str, tuple[float, float]] = LIMITS
+    sticky_family: bool = False  # sample_poses redraws a rejected pose in its first family
 
     def __init__(self, model: torch.nn.Module, config: PoseConfig | None = None) -> None:
-        self.config = config or PoseConfig()
+        self.config = config or PoseConfig(families=self.families)
+        if tuple(self.config.families) != self.families:
+            raise ValueError(
+                f"PoseConfig.families: {type(self).__name__} samples {self.families}, "
+                f"got {tuple(self.config.families)}"
+            )
         self.model = model
         names = list(model.joint_names)
         self.jidx = {n: i for i, n in enumerate(names)}
@@ -272,16 +294,18 @@ class PoseSampler:
     # -- sampling ----------------------------------------------------------------------------
     def family_of(self, u: Tensor) -> Tensor:
         """Family index (B,) of uniforms (B,): inverse CDF of ``family_weights``."""
-        return torch.searchsorted(self._family_cdf, u.contiguous(), right=True).clamp_max(len(FAMILIES) - 1)
+        return torch.searchsorted(self._family_cdf, u.contiguous(), right=True).clamp_max(
+            len(self.families) - 1
+        )
 
     def from_uniforms(self, u: Tensor, safe: bool = False) -> tuple[Tensor, Tensor]:
-        """(B, NUM_POSE_UNIFORMS) uniforms -> (pose (B, 22, 3) upright facing the camera, family (B,)).
+        """(B, num_uniforms) uniforms -> (pose (B, 22, 3) upright facing the camera, family (B,)).
 
         ``safe=True`` gives the conservative fallback (standing, arms away from the body); its family
         index is -1.
         """
-        if u.ndim != 2 or u.shape[1] != NUM_POSE_UNIFORMS:
-            raise ValueError(f"u: expected (B, {NUM_POSE_UNIFORMS}) uniforms, got {tuple(u.shape)}")
+        if u.ndim != 2 or u.shape[1] != self.num_uniforms:
+            raise ValueError(f"u: expected (B, {self.num_uniforms}) uniforms, got {tuple(u.shape)}")
         u = u.to(self.dtype)
         cur = _Cursor(u)
         fam = self.family_of(cur.take())
@@ -422,8 +446,10 @@ class PoseSampler:
 
     # -- anatomical angles -> axis-angle -------------------------------------------------------
     def _to_pose(self, p: dict[str, Tensor]) -> Tensor:
+        limits = self.limits
+
         def lim(key: str, side: str = "") -> Tensor:
-            lo, hi = LIMITS[key]
+            lo, hi = limits[key]
             return p[f"{key}_{side}" if side else key].clamp(lo, hi) * _DEG
 
         B = p["spine_flex"].shape[0]
@@ -451,8 +477,8 @@ class PoseSampler:
             elev, plane = _elev_plane_of(d)
             # shoulder limits: extension (arm behind the body) at most 70 degrees, horizontal
             # adduction across the chest at most 140 degrees once the arm is raised
-            elev = torch.where(plane < -30, elev.clamp(max=70), elev.clamp(max=LIMITS["arm_elev"][1]))
-            plane = torch.where(elev > 30, plane.clamp(max=LIMITS["arm_plane"][1]), plane)
+            elev = torch.where(plane < -30, elev.clamp(max=70), elev.clamp(max=limits["arm_elev"][1]))
+            plane = torch.where(elev > 30, plane.clamp(max=limits["arm_plane"][1]), plane)
             d = _dir_elev_plane(elev, plane)
             clav_elev = lim("clav_elev", s) + 0.2 * (elev - 80).clamp_min(0) * _DEG
             clav = torch.stack([torch.zeros_like(clav_elev), -clav_elev, -lim("clav_prot", s)], -1)
@@ -534,10 +560,12 @@ def sample_poses(
 ) -> tuple[Tensor, Tensor, BodyOutput, Tensor, Tensor]:
     """Sample one non-self-intersecting pose per body.
 
-    shape (B, S), view (B, 3, 3) camera-frame rotations; ``draw(idx, (NUM_POSE_UNIFORMS,))`` gives
+    shape (B, S), view (B, 3, 3) camera-frame rotations; ``draw(idx, (sampler.num_uniforms,))`` gives
     the candidate uniforms of items ``idx``. Returns (pose (B, 22, 3) with the view composed, family
     (B,) (-1 = fallback), the model output of the accepted poses (no translation), rounds (B,),
-    vertex normals (B, N, 3) of the accepted meshes).
+    vertex normals (B, N, 3) of the accepted meshes). With ``sampler.sticky_family`` a rejected
+    body is redrawn in the family of its first round (the family uniform of round 1 replaces
+    later rounds'), so rejection does not skew the family weights.
     """
     from everybody.data.shading import vertex_normals
 
@@ -552,7 +580,12 @@ def sample_poses(
     for r in range(R + 1):
         if pending.numel() == 0:
             break
-        u = draw(pending, (NUM_POSE_UNIFORMS,))
+        u = draw(pending, (sampler.num_uniforms,))
+        if sampler.sticky_family:
+            if r == 0:
+                first_family_u = u[:, 0].clone()  # pending is every item in round 0
+            else:
+                u[:, 0] = first_family_u[pending]
         cand, fam = sampler.from_uniforms(u, safe=(r == R))
         cand = apply_view(cand, view[pending])
         with torch.no_grad():

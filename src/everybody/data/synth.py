@@ -62,6 +62,35 @@ Annotation noise (not applied with ``clean=True``; defaults are mild)
   boundaries move by ``mask_noise`` pixels (grey dilation by max-pooling the label map, or
   erosion by min-pooling, chosen per block).
 
+Wide world (``poses="wide"``, ``WideConfig``)
+-------------------------------------------
+The same bodies, splits, rendering, visibility rule and noise, with a broader pose, view and
+camera distribution (``everybody synth --poses wide``):
+
+* poses from ``poses_wide.py`` (fifteen families: today's five plus running, kicking, lunge,
+  throwing, dance, sitting on the ground, crouching, kneeling, arms overhead, arms crossed;
+  wider limits; more self-intersection queries and Anny's mesh-collision check);
+* view: yaw over the full circle (back to the camera included), pitch up to +-45 and roll up to
+  +-30 degrees (uniform);
+* camera: focal length log-uniform in 160..1000 px at 256 px (short focal lengths put the
+  camera close, so near limbs are strongly foreshortened); every vertex at least
+  ``min_depth_m`` (0.5 m) in front of the camera;
+* framing (``FRAMINGS``, probabilities ``framing_probs`` 0.6 / 0.2 / 0.2): "full" places the
+  whole body as in the standard world; "knees" and "waist" place only the vertices above the
+  knees / the waist (head, chest, shoulders, upper arms) so that the frame cuts the body there
+  and the rest leaves the image. Truncated keypoints get v = 0 (the existing rule: outside the
+  image), the mask is cut at the image border, and ``bbox`` is the box of the visible mask;
+* occluders (``occluders.py``): 0-2 flat shapes pasted over the image. Occluded pixels are
+  background in the mask, covered visible keypoints become v = 1 (labelled, not visible),
+  ``gt/<stem>.npz`` has the extension ``occluder_mask`` (H, W) uint8;
+* ``params.synth`` also records ``poses``, ``framing`` and ``occluders`` (count); the ground
+  truth (3D, ``keypoints2d_clean`` positions) stays exact.
+
+``synth.json`` of a standard dataset is unchanged (no ``poses`` / ``wide`` keys), and so is
+every standard file: ``poses="standard"`` draws exactly the same random streams as before.
+The wide world draws its own layout (512 pose uniforms per round, 6 camera uniforms, then the
+occluder uniforms), so wide datasets are reproducible in the same way.
+
 Reproducibility and resuming
 ----------------------------
 Item i draws all of its random numbers from its own ``torch.Generator`` seeded from
@@ -81,7 +110,7 @@ from __future__ import annotations
 import hashlib
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -90,23 +119,90 @@ import torch
 import torch.nn.functional as Fnn
 from torch import Tensor
 
+from everybody.data.occluders import NUM_OCCLUDER_UNIFORMS, OccluderConfig, sample_occluders
 from everybody.data.poses import (
+    FAMILIES,
     NUM_VIEW_UNIFORMS,
     PoseConfig,
     PoseSampler,
     sample_poses,
     sample_view,
 )
+from everybody.data.poses_wide import WIDE_FAMILIES, WIDE_FAMILY_WEIGHTS, WidePoseSampler
 from everybody.data.shading import NUM_APPEARANCE_UNIFORMS, ShadingConfig, sample_appearance, shade
 from everybody.data.shapes import ShapeConfig, ShapeSampler, sample_shapes
 
-__all__ = ["SPLITS", "SynthConfig", "generate", "item_seed", "fast_rasterize", "keypoint_visibility"]
+__all__ = [
+    "SPLITS",
+    "POSE_DISTRIBUTIONS",
+    "FRAMINGS",
+    "SynthConfig",
+    "WideConfig",
+    "generate",
+    "item_seed",
+    "fast_rasterize",
+    "keypoint_visibility",
+]
 
 SPLITS: tuple[str, ...] = ("train", "standard", "obese", "pool")
 META_FILE = "synth.json"
 # Candidate bodies per rejection round, by split (about 1 / acceptance rate; part of the streams' layout).
 SHAPE_CANDIDATES: dict[str, int] = {"train": 1, "standard": 1, "obese": 6, "pool": 1}
 _NUM_CAMERA_UNIFORMS = 5
+_NUM_WIDE_CAMERA_UNIFORMS = 6  # focal, margin, fill, offset x/y, framing
+POSE_DISTRIBUTIONS: tuple[str, ...] = ("standard", "wide")
+FRAMINGS: tuple[str, ...] = ("full", "knees", "waist")  # wide world: what the camera frames
+# SynthConfig fields that ``poses="wide"`` replaces by WideConfig's (left out of its synth.json)
+_WIDE_REPLACES = ("family_weights", "pitch_max", "roll_max", "pose_max_rounds", "focal_range",
+                  "box_margin_range", "fill_range")  # fmt: skip
+
+
+@dataclass
+class WideConfig:
+    """The wide world's pose, view and camera distribution (``SynthConfig(poses="wide")``; see
+    "Wide world" in the module docstring). Angles in degrees, lengths in metres, pixels at
+    256-pixel images (scaled with ``image_size``)."""
+
+    family_weights: tuple[float, ...] = WIDE_FAMILY_WEIGHTS  # poses_wide.WIDE_FAMILIES order
+    pitch_max: float = 45.0  # |pitch| (about the camera x axis) uniform up to this
+    roll_max: float = 30.0  # |roll| (about the optical axis) uniform up to this
+    pose_max_rounds: int = 12  # rejection rounds (same family) before the conservative fallback
+    focal_range: tuple[float, float] = (160.0, 1000.0)  # log-uniform; short focal = close camera
+    box_margin_range: tuple[float, float] = (1.05, 1.3)  # growth of the framed part's tight box
+    fill_range: tuple[float, float] = (0.65, 1.0)  # grown framed box's longer side / image side
+    framing_probs: tuple[float, ...] = (0.6, 0.2, 0.2)  # FRAMINGS order: full body, knees up, waist up
+    min_depth_m: float = 0.5  # every vertex at least this far in front of the camera
+    occluder_count_probs: tuple[float, ...] = (0.55, 0.3, 0.15)  # 0, 1, 2 occluders per image
+    occluder_size_range: tuple[float, float] = (0.15, 0.45)  # longer half-axis / body box side
+    occluder_max_cover: float = 0.5  # occluders hiding more of the body than this are dropped
+
+    def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> ValueError:
+            return ValueError(f"WideConfig.{name}: {why}, got {getattr(self, name)!r}")
+
+        w = tuple(float(x) for x in self.framing_probs)
+        if len(w) != len(FRAMINGS) or min(w) < 0 or sum(w) <= 0:
+            raise bad(
+                "framing_probs", f"expected {len(FRAMINGS)} non-negative weights ({', '.join(FRAMINGS)})"
+            )
+        for name in ("focal_range", "box_margin_range", "fill_range"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise bad(name, "expected 0 < lo <= hi")
+        if self.box_margin_range[0] < 1.0:
+            raise bad("box_margin_range", "expected a margin >= 1")
+        if self.fill_range[1] > 1.0:
+            raise bad("fill_range", "expected fractions <= 1")
+        if self.min_depth_m <= 0:
+            raise bad("min_depth_m", "expected > 0")
+        self.occluder_config()
+
+    def occluder_config(self) -> OccluderConfig:
+        return OccluderConfig(
+            count_probs=tuple(self.occluder_count_probs),
+            size_range=tuple(self.occluder_size_range),
+            max_cover=self.occluder_max_cover,
+        )
 
 
 @dataclass
@@ -161,6 +257,10 @@ class SynthConfig:
     # so that files are byte-identical on machines with other core counts; one thread is also the
     # fastest on a busy 2-core machine (the work is many mid-sized ops).
     num_threads: int = 1
+    # pose / camera distribution: "standard" (the fields above; today's splits) or "wide" (``wide``
+    # replaces family_weights, pitch/roll, pose_max_rounds, focal/margin/fill; adds close-ups and occluders)
+    poses: Literal["standard", "wide"] = "standard"
+    wide: WideConfig = field(default_factory=WideConfig)
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> ValueError:
@@ -196,6 +296,14 @@ class SynthConfig:
             raise bad("num_threads", "expected an integer >= 0")
         if not 0 <= self.png_compress_level <= 9:
             raise bad("png_compress_level", "expected 0..9")
+        if self.poses not in POSE_DISTRIBUTIONS:
+            raise bad("poses", f"expected one of {', '.join(POSE_DISTRIBUTIONS)}")
+        if isinstance(self.wide, dict):  # from a synth.json record
+            self.wide = WideConfig(
+                **{k: tuple(v) if isinstance(v, list) else v for k, v in self.wide.items()}
+            )
+        if not isinstance(self.wide, WideConfig):
+            raise bad("wide", "expected a WideConfig")
         # validate the sub-configs early (they raise with their own field names)
         self.shape_config()
         self.pose_config()
@@ -211,6 +319,18 @@ class SynthConfig:
         )
 
     def pose_config(self) -> PoseConfig:
+        if self.poses == "wide":
+            w = self.wide
+            return PoseConfig(
+                family_weights=tuple(w.family_weights),
+                yaw_range=tuple(self.yaw_range),
+                pitch_max=w.pitch_max,
+                roll_max=w.roll_max,
+                penetration_tol_m=self.penetration_tol_m,
+                min_penetrating_points=self.min_penetrating_points,
+                max_rounds=w.pose_max_rounds,
+                families=WIDE_FAMILIES,
+            )
         return PoseConfig(
             family_weights=tuple(self.family_weights),
             yaw_range=tuple(self.yaw_range),
@@ -230,8 +350,24 @@ class SynthConfig:
         )
 
     def to_json(self) -> dict[str, Any]:
-        d = asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+        """JSON record (synth.json). ``poses="standard"`` records exactly today's keys (no
+        ``poses`` / ``wide``), so existing standard datasets keep matching their record."""
+
+        def plain(v: Any) -> Any:
+            if isinstance(v, (tuple, list)):
+                return [plain(x) for x in v]
+            if isinstance(v, dict):
+                return {k: plain(x) for k, x in v.items()}
+            return v
+
+        d = plain(asdict(self))
+        if self.poses == "standard":
+            d.pop("poses")
+            d.pop("wide")
+        else:
+            for k in _WIDE_REPLACES:
+                d.pop(k)
+        return d
 
     def bmi_range(self, split: str) -> tuple[float, float]:
         if split in ("train", "standard"):
@@ -533,6 +669,51 @@ def _place(vertices: Tensor, f: Tensor, size: int, margin: Tensor, fill: Tensor,
     return t
 
 
+def _place_wide(
+    vertices: Tensor, f: Tensor, size: int, margin: Tensor, fill: Tensor, offset: Tensor, min_depth: float
+) -> Tensor:
+    """``_place`` for the wide camera, robust to strong perspective: the framed vertices (B, N, 3)
+    may span more depth than their distance to the camera (close-ups, pitched bodies).
+
+    The fixed-point step scales the distance of the vertices' mean depth (not the root's) by the
+    box ratio, damped to [0.5, 2] per step, and never brings a framed vertex nearer than
+    ``min_depth`` metres; the lateral step uses that mean depth too. The final pass on all the
+    framed vertices moves the body away until the grown box fits, as in ``_place``.
+    """
+    c = size / 2.0
+    target = fill * size / margin
+    sub = vertices[:, ::8]
+    zbar = sub[..., 2].mean(1)
+    floor = min_depth - sub[..., 2].amin(1)  # smallest root depth keeping every framed vertex in front
+    ext = (sub[..., :2].amax(1) - sub[..., :2].amin(1)).amax(-1)
+    tz = torch.maximum(f * ext / target - zbar, floor)
+    t = torch.stack([torch.zeros_like(tz), torch.zeros_like(tz), tz], -1)
+
+    def box(v: Tensor) -> tuple[Tensor, Tensor]:
+        P = v + t[:, None]
+        uv = f[:, None, None] * P[..., :2] / P[..., 2:].clamp_min(1e-3) + c
+        return uv.amin(1), uv.amax(1)
+
+    for _ in range(8):
+        lo, hi = box(sub)
+        ratio = ((hi - lo).amax(-1) / target).clamp(0.5, 2.0)
+        t[:, 2] = torch.maximum((t[:, 2] + zbar) * ratio - zbar, floor)
+        lo, hi = box(sub)
+        wh = hi - lo
+        slack = ((size - margin[:, None] * wh) / 2).clamp_min(0)
+        t[:, :2] = t[:, :2] + (c + offset * slack - (lo + hi) / 2) * (t[:, 2:3] + zbar[:, None]) / f[:, None]
+    for _ in range(40):  # safety on all the framed vertices: the grown box must lie inside the image
+        lo, hi = box(vertices)
+        centre, half = (lo + hi) / 2, margin[:, None] * (hi - lo) / 2
+        out = ((centre - half < -0.5) | (centre + half > size + 0.5)).any(-1)
+        if not bool(out.any()):
+            break
+        t[:, 2] = torch.where(out, (t[:, 2] + zbar) * 1.03 - zbar, t[:, 2])
+        shift = (c - centre) * 0.1 * out[:, None]
+        t[:, :2] = t[:, :2] + shift * (t[:, 2:3] + zbar[:, None]) / f[:, None]
+    return t
+
+
 def _mask_noise(labels: Tensor, u: Tensor, radius: int, prob: float) -> Tensor:
     """Move part boundaries by ``radius`` px in random blocks: labels (B, H, W) uint8, u (B, 2, h, w)
     block uniforms (u[:, 0] < prob: block active; u[:, 1] < 0.5: dilate (max-pool) else erode)."""
@@ -582,6 +763,34 @@ def _png_bytes(image: np.ndarray, level: int) -> bytes:
 # ----------------------------------------------------------------------------------------------
 
 
+def _framing_sets(model: torch.nn.Module) -> tuple[Tensor, int]:
+    """Vertices the wide camera frames, per ``FRAMINGS`` entry: (len(FRAMINGS), N) bool, and the
+    index of an always-framed anchor vertex (a head vertex).
+
+    By each vertex's dominant bone: "full" every vertex; "knees" all but the shins, feet and
+    toes (the frame ends near the knees); "waist" the head part plus spine01..spine03,
+    clavicles, shoulders and upper arms (the frame ends near the waist; hands may fall outside).
+    """
+    raw = model.raw
+    labels = list(raw.bone_labels)
+    w = raw.vertex_bone_weights.detach()
+    idx = raw.vertex_bone_indices.detach().long()
+    dominant = idx.gather(1, w.argmax(1, keepdim=True))[:, 0]
+    names = [labels[i] for i in dominant.tolist()]
+    parts = model.vertex_parts
+    lower = torch.tensor([any(k in nm for k in ("lowerleg", "foot", "toe")) for nm in names])
+    upper = torch.tensor(
+        [
+            nm in ("spine01", "spine02", "spine03") or nm.startswith(("clavicle", "shoulder", "upperarm"))
+            for nm in names
+        ]
+    )
+    full = torch.ones(len(names), dtype=torch.bool)
+    waist = upper | (parts == 0)
+    anchor = int(torch.nonzero(parts == 0)[0, 0])  # any head vertex: framed in every framing
+    return torch.stack([full, ~lower, waist]), anchor
+
+
 class _World:
     """Model, samplers and constants shared by the chunks of one run."""
 
@@ -591,11 +800,16 @@ class _World:
         self.config = config
         self.model = eb.body.load("anny")
         self.shapes = ShapeSampler(self.model, config.shape_config())
-        self.poses = PoseSampler(self.model, config.pose_config())
+        self.wide = config.poses == "wide"
+        sampler = WidePoseSampler if self.wide else PoseSampler
+        self.poses = sampler(self.model, config.pose_config())
         self.shading = config.shading_config()
         self.faces = self.model.faces
         self.face_parts = self.model.face_parts
         self.lut = torch.cat([torch.zeros(1, dtype=torch.long), self.face_parts.long() + 1])
+        if self.wide:
+            self.framed, self.anchor = _framing_sets(self.model)
+            self.occluders = config.wide.occluder_config()
 
     def chunk(self, split: str, seed: int, start: int) -> dict[str, Any]:
         """Compute items [start, start + batch_size) of a split (all of them, see the docstring)."""
@@ -611,11 +825,32 @@ class _World:
         )
         pose, family, out0, rounds, normals = sample_poses(self.poses, shape, view_R, rng.uniform)
         # camera and placement
-        uc = rng.uniform(allb, (_NUM_CAMERA_UNIFORMS,))
-        f = (cfg.focal_range[0] + (cfg.focal_range[1] - cfg.focal_range[0]) * uc[:, 0]) * (S / 256.0)
-        margin = cfg.box_margin_range[0] + (cfg.box_margin_range[1] - cfg.box_margin_range[0]) * uc[:, 1]
-        fill = cfg.fill_range[0] + (cfg.fill_range[1] - cfg.fill_range[0]) * uc[:, 2]
-        transl = _place(out0.vertices, f, S, margin, fill, 2 * uc[:, 3:5] - 1)
+        framing = torch.zeros(B, dtype=torch.long)
+        if self.wide:
+            w = cfg.wide
+            uc = rng.uniform(allb, (_NUM_WIDE_CAMERA_UNIFORMS,))
+            lf0, lf1 = math.log(w.focal_range[0]), math.log(w.focal_range[1])
+            f = torch.exp(lf0 + (lf1 - lf0) * uc[:, 0]) * (S / 256.0)
+            margin = w.box_margin_range[0] + (w.box_margin_range[1] - w.box_margin_range[0]) * uc[:, 1]
+            fill = w.fill_range[0] + (w.fill_range[1] - w.fill_range[0]) * uc[:, 2]
+            fw = torch.tensor(w.framing_probs, dtype=torch.float64)
+            cdf = (fw.cumsum(0) / fw.sum()).to(uc.dtype)
+            framing = torch.searchsorted(cdf, uc[:, 5].contiguous(), right=True).clamp_max(len(FRAMINGS) - 1)
+            # place the framed vertices (the others replaced by an always-framed anchor vertex)
+            keep = self.framed[framing]  # (B, N)
+            v0 = out0.vertices
+            framed_v = torch.where(keep[..., None], v0, v0[:, self.anchor : self.anchor + 1])
+            transl = _place_wide(framed_v, f, S, margin, fill, 2 * uc[:, 3:5] - 1, w.min_depth_m)
+            # no vertex behind (or grazing) the camera: move the body away where needed
+            near = (v0[..., 2] + transl[:, None, 2]).amin(1)
+            transl[:, 2] = transl[:, 2] + (w.min_depth_m - near).clamp_min(0)
+            u_occ = rng.uniform(allb, (NUM_OCCLUDER_UNIFORMS,))
+        else:
+            uc = rng.uniform(allb, (_NUM_CAMERA_UNIFORMS,))
+            f = (cfg.focal_range[0] + (cfg.focal_range[1] - cfg.focal_range[0]) * uc[:, 0]) * (S / 256.0)
+            margin = cfg.box_margin_range[0] + (cfg.box_margin_range[1] - cfg.box_margin_range[0]) * uc[:, 1]
+            fill = cfg.fill_range[0] + (cfg.fill_range[1] - cfg.fill_range[0]) * uc[:, 2]
+            transl = _place(out0.vertices, f, S, margin, fill, 2 * uc[:, 3:5] - 1)
         K = torch.zeros(B, 3, 3)
         K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = f, f, S / 2.0, S / 2.0, 1.0
         # the posed mesh moved by transl: exactly what ``m(pose, shape, transl)`` computes (vertices
@@ -643,6 +878,20 @@ class _World:
             joints, jpix, verts, vpix, self.faces, self.face_parts, K, (S, S),
             cfg.occlusion_radius_factor, cfg.occlusion_min_m, setup,
         )  # fmt: skip
+        occ_mask = occ_rgb = None
+        occ_count = torch.zeros(B, dtype=torch.long)
+        if self.wide:
+            # occluders: covered pixels leave the mask, covered visible keypoints become v = 1
+            body = labels > 0
+            occ_mask, occ_rgb, occ_count = sample_occluders(
+                u_occ, body, _bbox_from_mask(labels), S, self.occluders
+            )
+            labels = torch.where(occ_mask, torch.zeros_like(labels), labels)
+            q = torch.floor(jpix).long()
+            inimg = vis > 0
+            qi, qj = q[..., 1].clamp(0, S - 1), q[..., 0].clamp(0, S - 1)
+            hidden = occ_mask[torch.arange(B)[:, None], qi, qj] & inimg
+            vis = torch.where(hidden & (vis == 2), torch.ones_like(vis), vis)
         clean_kp = torch.cat([jpix, vis[..., None].to(jpix.dtype)], -1)
         # annotation noise (drawn even when clean, so clean and noisy runs share bodies and images)
         blk = cfg.mask_noise_block
@@ -668,12 +917,19 @@ class _World:
                 face_index, bary, verts, self.faces, self.model.vertex_parts, K, app, noise,
                 self.shading.pixel_noise, normals,
             )  # fmt: skip
+            if occ_mask is not None and occ_rgb is not None:
+                rgb = occ_rgb
+                if noise is not None:
+                    rgb = rgb + (noise.to(rgb.dtype) - 0.5) * (2 * 3**0.5 * self.shading.pixel_noise)
+                rgb = (rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8)
+                image = torch.where(occ_mask[..., None], rgb, image)
         box = _bbox_from_mask(mask)
         return {
             "pose": pose, "shape": shape, "transl": transl, "K": K, "family": family, "rounds": rounds,
             "view": view_ang, "anthro": anthro, "vertices": verts, "joints": joints,
             "rest_vertices": out0.rest_vertices, "labels": labels, "mask": mask, "image": image,
-            "keypoints": kp, "keypoints_clean": clean_kp, "bbox": box,
+            "keypoints": kp, "keypoints_clean": clean_kp, "bbox": box, "framing": framing,
+            "occluder_mask": occ_mask, "occluders": occ_count,
         }  # fmt: skip
 
 
@@ -737,7 +993,8 @@ def generate(
 
     model = eb.body.load("anny")
     world: _World | None = None  # built on the first chunk that has work to do
-    from everybody.data.poses import FAMILIES
+    wide = cfg.poses == "wide"
+    families = WIDE_FAMILIES if wide else FAMILIES
 
     meta = {
         "generator": "everybody.data.synth/v1",
@@ -762,7 +1019,9 @@ def generate(
         torch.set_num_threads(cfg.num_threads)
     written, skipped = 0, 0
     bmis: list[float] = []
-    fam_counts = dict.fromkeys((*FAMILIES, "fallback"), 0)
+    fam_counts = dict.fromkeys((*families, "fallback"), 0)
+    framing_counts = dict.fromkeys(FRAMINGS, 0)
+    occluded_items = 0
     rounds_sum = 0
     try:
         for start in range(0, n, B):
@@ -779,7 +1038,7 @@ def generate(
                 gt = None
                 a = {k: float(v[j]) for k, v in res["anthro"].items()}
                 fam = int(res["family"][j])
-                fam_name = FAMILIES[fam] if fam >= 0 else "fallback"
+                fam_name = families[fam] if fam >= 0 else "fallback"
                 if split != "pool":
                     params = model.params_to_json(res["pose"][j], res["shape"][j], res["transl"][j])
                     params["K"] = res["K"][j].tolist()
@@ -794,6 +1053,10 @@ def generate(
                             for k, x in zip(("yaw", "pitch", "roll"), res["view"][j].tolist(), strict=True)
                         },
                     }
+                    if wide:
+                        params["synth"]["poses"] = "wide"
+                        params["synth"]["framing"] = FRAMINGS[int(res["framing"][j])]
+                        params["synth"]["occluders"] = int(res["occluders"][j])
                     gt = {
                         "joints3d": res["joints"][j],
                         "vertices": res["vertices"][j],
@@ -804,6 +1067,8 @@ def generate(
                         "anthropometry": a,
                         "extra": {"keypoints2d_clean": res["keypoints_clean"][j].float().numpy()},
                     }
+                    if wide:
+                        gt["extra"]["occluder_mask"] = res["occluder_mask"][j].numpy().astype(np.uint8)
                 image = None
                 if res["image"] is not None:
                     image = _png_bytes(res["image"][j].numpy(), cfg.png_compress_level)
@@ -821,6 +1086,9 @@ def generate(
                 written += 1
                 bmis.append(a["bmi"])
                 fam_counts[fam_name] += 1
+                if wide:
+                    framing_counts[FRAMINGS[int(res["framing"][j])]] += 1
+                    occluded_items += int(res["occluders"][j] > 0)
                 rounds_sum += int(res["rounds"][j])
             writer.flush()
             if bar is not None:
@@ -831,6 +1099,9 @@ def generate(
             bar.close()
     writer.close()
     secs = time.perf_counter() - t0
+    extra: dict[str, Any] = {}
+    if wide:
+        extra = {"poses": "wide", "framing": framing_counts, "occluded_items": occluded_items}
     return {
         "split": split,
         "n": n,
@@ -843,4 +1114,5 @@ def generate(
         "families": fam_counts,
         "pose_rounds_mean": rounds_sum / written if written else 0.0,
         "out_dir": str(root),
+        **extra,
     }

@@ -1,76 +1,261 @@
 """Mesh labels for 2D-only data: fit a pool with OMR, then write a dataset whose gt/ are the fits.
 
-The result is an ordinary dataset directory (FORMAT.md): annotations.json, masks/ and images/
-are copied from the pool, ``gt/<stem>.npz`` are the successful fits (failed items are left
-out of the labelled set and listed in ``labels.json``). ``everybody train --data train,LABELED``
+``label_pool(POOL, OUT)`` fits the pool into ``OUT/fits`` (one process, ``fit_dataset``; or on Ray
+with ``ray=RayConfig(...)``, ``everybody.fit.label_ray``) and writes ``OUT/dataset``: an ordinary
+dataset directory (FORMAT.md) whose annotations.json, masks/ and images/ are the pool's and whose
+``gt/<stem>.npz`` are the successful ("ok") fits. ``everybody train --data train,OUT/dataset``
 then retrains a regressor on the biased set plus the pseudo-labels (the paper's Tables 4-5).
+
+Label quality. Every label carries its fit's final losses: ``gt/<stem>.npz`` holds the extension
+key ``label_losses`` (JSON text) and ``OUT/dataset/labels.json`` an entry per pool item:
+
+* ``labels.json`` = ``{"pool", "fits", "method", "labeled": int, "dropped": [stems], "errors":
+  {stem: reason}, "label_loss": {"definition", "weights", "percentiles"}, "run": {...}, "items":
+  [{"stem", "status": "labeled" | "dropped", "fit_status": "ok" | "failed" | "implausible" |
+  "not fitted", "seconds", "losses": {term: value}, "loss_2d", "loss_shape", "label_loss",
+  "error" (dropped only)}]}`` in pool order;
+* ``loss_2d`` is L_2D (the Geman-McClure keypoint term, fitting pixels^2, summed over the labelled
+  keypoints), ``loss_shape`` is L_shape (sum over the annotated parts of 1 - soft IoU; 0 without a
+  mask or with ``--no-shape-loss``), both unweighted, at the fit's final parameters;
+* ``label_loss = w_2D * loss_2d + w_shape * loss_shape`` with the fit's own weights
+  (``settings.weights.keypoints`` and ``.shape``): the data part of the objective the fit
+  minimised. Lower is better; None when a term is not finite.
+
+``keep_labels`` / ``filter_label_items`` apply ``everybody train --max-label-loss RULE``: RULE ``X``
+keeps the labels with ``label_loss <= X``; ``pNN`` keeps those at or below the NN-th percentile of
+``label_loss`` among the labels of their own dataset (``p90`` drops the worst tenth). Items of a
+dataset without labels.json are all kept.
 """
 
 from __future__ import annotations
 
-import shutil
+import math
+import sys
+import time
 from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
 
 from everybody.fit.run import FitConfig, fit_dataset
 
+__all__ = ["LABELS", "labeled_dataset", "label_pool", "parse_label_rule", "read_label_losses", "keep_labels",
+           "filter_label_items"]  # fmt: skip
 
-def labeled_dataset(pool_dir: str | Path, fits_dir: str | Path, out_dir: str | Path) -> dict:
-    """Combine a 2D-only dataset and its fits into a dataset with gt/; returns a summary."""
+LABELS = "labels.json"
+LABEL_LOSS_DEFINITION = "w_2D * loss_2d + w_shape * loss_shape (the fit's weights; see everybody.fit.labels)"
+
+
+def _finite(v: Any) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
+def _label_losses(losses: dict[str, Any], w_kp: float, w_shape: float) -> dict[str, float | None]:
+    """loss_2d, loss_shape and label_loss (None where not finite) of one fit's summary losses."""
+    kp = _finite(losses.get("keypoints"))
+    shape = _finite(losses.get("shape", 0.0))
+    total = None if kp is None or shape is None else w_kp * kp + w_shape * shape
+    return {"loss_2d": kp, "loss_shape": shape, "label_loss": total}
+
+
+def _write_label_npz(fit_npz: Path, out: Path, losses: dict[str, Any]) -> None:
+    """The fit's npz plus ``label_losses`` (JSON text), written atomically; never unpickles."""
+    from everybody.io_utils import json_dumps, save_npz_atomic
+
+    with np.load(fit_npz, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k != "label_losses"}
+    arrays["label_losses"] = np.array(json_dumps(losses).strip())
+    save_npz_atomic(out, arrays)
+
+
+def labeled_dataset(pool_dir: str | Path, fits_dir: str | Path, out_dir: str | Path,
+                    run: dict[str, Any] | None = None) -> dict:  # fmt: skip
+    """Combine a 2D-only dataset and its fits into a dataset with gt/; returns the labels.json
+    summary (module notes). Resumable: items already in ``out_dir`` are kept, their gt rewritten
+    only when the fit is newer; items whose fit is no longer "ok" are removed. ``run``: figures of
+    the fitting run, recorded as ``run``."""
     from everybody.data import Dataset, DatasetWriter, read_fits
+    from everybody.io_utils import atomic_write_json
 
     pool = Dataset(pool_dir)
     fits = read_fits(fits_dir)
-    ok = set(fits.ok_stems)
+    entries = {it["stem"]: it for it in fits.items}
+    weights = fits.settings.get("weights") if isinstance(fits.settings.get("weights"), dict) else {}
+    w_kp = _finite(weights.get("keypoints", 1.0))
+    w_shape = _finite(weights.get("shape", 0.0))
+    w_kp, w_shape = (1.0 if w_kp is None else w_kp), (0.0 if w_shape is None else w_shape)
     out = Path(out_dir)
     writer = DatasetWriter(out)
     already = writer.done_stems()
-    kept, dropped, errors = [], [], {}
-    not_ok = {it["stem"]: it.get("error", it["status"]) for it in fits.items if it["status"] != "ok"}
+    kept, dropped, errors, items = [], [], {}, []
     try:
         for i in range(len(pool)):
             item = pool.item(i)
-            if item.stem not in ok:
-                dropped.append(item.stem)
-                errors[item.stem] = not_ok.get(item.stem, "not fitted")
-                continue
-            if item.stem in already:
-                kept.append(item.stem)
-                continue
-            try:  # one unreadable file drops its item, not the labelled set
-                mask = pool.load_mask(i)[0] if item.has_mask else None
-                image = pool.image_path(i).read_bytes() if item.has_image else None
-                writer.add(item.stem, item.keypoints, item.bbox, item.width, item.height, K=item.K, image=image,
-                           mask=mask)  # fmt: skip
-                gt_path = out / "gt" / f"{item.stem}.npz"
-                gt_path.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(fits.path(item.stem), gt_path)
-            except (ValueError, OSError) as e:
-                writer.remove(item.stem)
-                dropped.append(item.stem)
-                errors[item.stem] = " ".join(f"{type(e).__name__}: {e}".split())
-                continue
-            kept.append(item.stem)
+            stem = item.stem
+            entry = entries.get(stem)
+            fit_status = entry["status"] if entry is not None else "not fitted"
+            raw = entry.get("losses") if entry is not None and isinstance(entry.get("losses"), dict) else {}
+            losses = {str(k): _finite(v) for k, v in raw.items()}
+            rec: dict[str, Any] = {"stem": stem, "fit_status": fit_status,
+                                   "seconds": _finite(entry.get("seconds")) if entry is not None else None,
+                                   "losses": losses, **_label_losses(losses, w_kp, w_shape)}  # fmt: skip
+            why = None
+            if fit_status != "ok":
+                why = (entry.get("error") or fit_status) if entry is not None else "not fitted"
+                if stem in already:
+                    writer.remove(stem)
+            else:
+                try:  # one unreadable file drops its item, not the labelled set
+                    if stem not in already:
+                        mask = pool.load_mask(i)[0] if item.has_mask else None
+                        image = pool.image_path(i).read_bytes() if item.has_image else None
+                        writer.add(stem, item.keypoints, item.bbox, item.width, item.height, K=item.K, image=image,
+                                   mask=mask)  # fmt: skip
+                    gt_path = out / "gt" / f"{stem}.npz"
+                    src = fits.path(stem)
+                    if not gt_path.is_file() or gt_path.stat().st_mtime_ns <= src.stat().st_mtime_ns:
+                        _write_label_npz(src, gt_path, {**{k: rec[k] for k in ("loss_2d", "loss_shape", "label_loss")},
+                                                        "losses": losses})  # fmt: skip
+                except (ValueError, OSError) as e:
+                    writer.remove(stem)
+                    why = " ".join(f"{type(e).__name__}: {e}".split())
+            if why is None:
+                rec["status"] = "labeled"
+                kept.append(stem)
+            else:
+                rec["status"] = "dropped"
+                rec["error"] = why
+                dropped.append(stem)
+                errors[stem] = why
+            items.append(rec)
     finally:
         writer.close()
+    vals = np.array([r["label_loss"] for r in items if r["status"] == "labeled" and r["label_loss"] is not None])
+    pct = {f"p{q}": float(np.percentile(vals, q)) for q in (10, 50, 90, 99)} if vals.size else {}
     summary = {"pool": str(pool_dir), "fits": str(fits_dir), "method": fits.method, "labeled": len(kept),
-               "dropped": dropped, "errors": errors}  # fmt: skip
-    from everybody.io_utils import atomic_write_json
-
-    atomic_write_json(out / "labels.json", summary)
+               "dropped": dropped, "errors": errors, "items": items, "run": run or {},
+               "label_loss": {"definition": LABEL_LOSS_DEFINITION, "weights": {"keypoints": w_kp, "shape": w_shape},
+                              "percentiles": pct}}  # fmt: skip
+    atomic_write_json(out / LABELS, summary, indent=1)
     return summary
 
 
-def label_pool(pool_dir: str | Path, out_dir: str | Path, cfg: FitConfig | None = None, **fit_kwargs) -> dict:
+def label_pool(pool_dir: str | Path, out_dir: str | Path, cfg: FitConfig | None = None, *, ray: Any = None,
+               **fit_kwargs) -> dict:  # fmt: skip
     """Fit ``pool_dir`` (OMR by default) into ``out_dir/fits`` and write ``out_dir/dataset``.
 
-    Items whose fit failed or is implausible are dropped (listed in ``dropped``, with the reason in
-    ``errors``). ``out_dir`` must not be, or lie inside, the pool (its outputs would overwrite inputs)."""
+    ``ray``: a ``label_ray.RayConfig`` to fit on Ray (None: one process, ``fit_dataset``);
+    ``fit_kwargs`` go to the fitting function (regressor, batch_size, device, progress, limit,
+    retry_failed). Items whose fit failed or is implausible are dropped (listed in ``dropped``,
+    with the reason in ``errors``). ``out_dir`` must not be, or lie inside, the pool (its outputs
+    would overwrite inputs). Returns the labels.json summary."""
     out = Path(out_dir)
     rp, ro = Path(pool_dir).resolve(), out.resolve()
     if ro == rp or rp in ro.parents:
         raise ValueError(f"--out {out_dir}: lies inside the pool {pool_dir}; write the labels elsewhere")
-    fit_dataset(pool_dir, out / "fits", cfg or FitConfig(), **fit_kwargs)
-    return labeled_dataset(pool_dir, out / "fits", out / "dataset")
+    if ray is not None and cfg is not None and cfg.body_model != "anny":
+        raise ValueError(f"body_model {cfg.body_model!r}: the Ray engine labels with Anny; label in one process (ray=None)")
+    t0 = time.perf_counter()
+    if ray is None:
+        fit_dataset(pool_dir, out / "fits", cfg or FitConfig(), **fit_kwargs)
+        run: dict[str, Any] = {"engine": "single process"}
+    else:
+        from everybody.fit.label_ray import fit_pool_ray
+
+        run = fit_pool_ray(pool_dir, out / "fits", cfg or FitConfig(), ray, **fit_kwargs)["ray"]
+    run["fit_wall_s"] = time.perf_counter() - t0
+    return labeled_dataset(pool_dir, out / "fits", out / "dataset", run=run)
 
 
-__all__ = ["labeled_dataset", "label_pool"]
+# ----------------------------------------------------------------------------------------------
+# --max-label-loss
+# ----------------------------------------------------------------------------------------------
+
+
+def parse_label_rule(rule: float | str) -> tuple[str, float]:
+    """``X`` (a number >= 0) -> ("max", X); ``"pNN"`` (0 < NN <= 100) -> ("percentile", NN);
+    ValueError naming the option otherwise."""
+    if isinstance(rule, (int, float)) and not isinstance(rule, bool):
+        v, kind = float(rule), "max"
+    else:
+        text = str(rule).strip().lower()
+        kind = "percentile" if text.startswith("p") else "max"
+        try:
+            v = float(text[1:] if kind == "percentile" else text)
+        except ValueError:
+            v = float("nan")
+    if kind == "max" and not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"--max-label-loss {rule!r}: expected a label loss >= 0, or pNN for a percentile (e.g. p90)")
+    if kind == "percentile" and not (math.isfinite(v) and 0 < v <= 100):
+        raise ValueError(f"--max-label-loss {rule!r}: expected a percentile p1 to p100 (e.g. p90)")
+    return kind, v
+
+
+def read_label_losses(dataset_dir: str | Path) -> dict[str, float | None] | None:
+    """stem -> label_loss from ``DATASET/labels.json`` (None for a dataset without one); raises
+    DataError naming the file and field when it is malformed or predates the per-item losses."""
+    from everybody.data import DataError
+    from everybody.data.dataset import _read_json
+
+    path = Path(dataset_dir) / LABELS
+    if not path.is_file():
+        return None
+    obj = _read_json(path, str(path))
+    if not isinstance(obj, dict) or not isinstance(obj.get("items"), list):
+        raise DataError(str(path), "items", "missing (made by an older everybody label: rerun it to record the losses)")
+    out: dict[str, float | None] = {}
+    for k, it in enumerate(obj["items"]):
+        if not isinstance(it, dict) or not isinstance(it.get("stem"), str):
+            raise DataError(str(path), f"items[{k}].stem", "expected an object with a string stem")
+        v = it.get("label_loss")
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise DataError(str(path), f"items[{k}].label_loss", f"expected a number or null, got {v!r}")
+        out[it["stem"]] = None if v is None else float(v)
+    return out
+
+
+def keep_labels(dataset_dir: str | Path, stems: list[str], rule: float | str) -> np.ndarray | None:
+    """Boolean mask over ``stems`` of the labels that ``rule`` keeps (module notes), or None when
+    the dataset has no labels.json. Items without a finite label_loss are dropped."""
+    kind, v = parse_label_rule(rule)
+    losses = read_label_losses(dataset_dir)
+    if losses is None:
+        return None
+    vals = np.array([np.nan if losses.get(s) is None else losses[s] for s in stems], dtype=np.float64)
+    finite = np.isfinite(vals)
+    if kind == "max":
+        limit = v
+    else:
+        limit = float(np.percentile(vals[finite], v)) if finite.any() else -np.inf
+    return finite & (np.nan_to_num(vals, nan=np.inf) <= limit)
+
+
+def filter_label_items(parts: list[dict[str, Any]], dirs: list[str] | tuple[str, ...], rule: float | str,
+                       quiet: bool = False) -> list[dict[str, Any]]:  # fmt: skip
+    """Drop the items of labelled datasets that ``rule`` rejects from preloaded training parts
+    (dicts of per-item tensors / arrays plus ``sources``: (dir, stem) pairs, one per item).
+    ValueError when no dataset in ``dirs`` has a labels.json. Prints one line per dataset trimmed."""
+    parse_label_rule(rule)
+    out, labelled = [], 0
+    for part, d in zip(parts, dirs, strict=True):
+        stems = [s for _, s in part["sources"]]
+        keep = keep_labels(d, stems, rule)
+        if keep is None:
+            out.append(part)
+            continue
+        labelled += 1
+        idx = np.nonzero(keep)[0]
+        new: dict[str, Any] = {}
+        for k, val in part.items():
+            if k == "sources":
+                new[k] = [val[j] for j in idx]
+            else:
+                new[k] = val[idx] if isinstance(val, np.ndarray) else val[torch.as_tensor(idx, dtype=torch.long)]
+        if not quiet:
+            print(f"{d}: {len(idx)} of {len(stems)} labels kept (--max-label-loss {rule})", file=sys.stderr)
+        out.append(new)
+    if labelled == 0:
+        raise ValueError(f"--max-label-loss {rule}: none of {', '.join(map(str, dirs))} has a {LABELS} "
+                         "(made by everybody label)")  # fmt: skip
+    return out

@@ -18,6 +18,18 @@ from everybody.camera import project_camera_points
 from everybody.priors import AnnyPosePrior, AnnyShapePrior
 
 UPRIGHT_TOLERANCE = math.radians(10.0)
+# Limb joints (Anny's and SMPL's names) and the COCO-17 keypoints below them in their chain.
+_LIMB_KEYPOINTS: dict[str, tuple[int, ...]] = {
+    "upperleg01.L": (13, 15), "lowerleg01.L": (15,), "upperleg01.R": (14, 16), "lowerleg01.R": (16,),
+    "upperarm01.L": (7, 9), "lowerarm01.L": (9,), "upperarm01.R": (8, 10), "lowerarm01.R": (10,),
+    "left_hip": (13, 15), "left_knee": (15,), "right_hip": (14, 16), "right_knee": (16,),
+    "left_shoulder": (7, 9), "left_elbow": (9,), "right_shoulder": (8, 10), "right_elbow": (10,),
+}  # fmt: skip
+
+
+def limb_chains(joint_names: list[str]) -> list[tuple[int, list[int]]]:
+    """(joint index, COCO-17 keypoints below it) for the body's limb joints (``_LIMB_KEYPOINTS``)."""
+    return [(i, list(_LIMB_KEYPOINTS[n])) for i, n in enumerate(joint_names) if n in _LIMB_KEYPOINTS]
 
 
 @dataclass
@@ -94,6 +106,7 @@ class LossWeights:
     cam_scale: float = 1.0
     upright: float = 3000.0  # items without hips: torso pitch beyond UPRIGHT_TOLERANCE, radians^2
     unseen_shape: float = 10.0  # items without legs: the phenotypes held at the prior's mean
+    unseen_pose: float = 0.0  # limb joints no keypoint constrains: rotation held at the A-pose, radians^2
 
 
 @dataclass
@@ -125,6 +138,7 @@ class Objective:
         ref = self.body.faces
         self.pose_prior = (self.pose_prior if self.pose_prior is not None else AnnyPosePrior()).to(ref.device)
         self.shape_prior = (self.shape_prior if self.shape_prior is not None else AnnyShapePrior()).to(ref.device)
+        self._limb_chains = limb_chains(list(self.body.joint_names))
 
     def terms(
         self,
@@ -144,7 +158,7 @@ class Objective:
             "pose_prior": self.pose_prior(pose),
             "shape_prior": self.shape_prior(shape),
         }
-        terms.update(self._unseen_priors(out.joints, shape, targets))
+        terms.update(self._unseen_priors(out.joints, pose, shape, targets))
         if use_shape_loss and targets.masks is not None:
             verts = self.body.render_vertices(out.vertices) if self.render.surface_offsets else out.vertices
             vpix, vdepth = render.project_perspective(verts, targets.K_crop)
@@ -163,7 +177,9 @@ class Objective:
             terms["shape"] = torch.where(targets.has_mask, l_shape, torch.zeros_like(l_shape))
         return terms
 
-    def _unseen_priors(self, joints: torch.Tensor, shape: torch.Tensor, targets: Targets) -> dict[str, torch.Tensor]:
+    def _unseen_priors(
+        self, joints: torch.Tensor, pose: torch.Tensor, shape: torch.Tensor, targets: Targets
+    ) -> dict[str, torch.Tensor]:
         """Priors for what a photo cut at the waist cannot show (``Targets.hips_unseen``/``legs_unseen``).
 
         upright: the torso axis (mid-hip to mid-shoulder, camera frame) tilted towards or away from
@@ -174,6 +190,10 @@ class Objective:
         legs a photo shows head and shoulders, mostly clothed, and nothing of stature or leg
         length, so the whole body shape stays close to the average adult (the demo portraits
         came out 2.0-2.2 m tall at BMI 30-37 with height and proportions alone held).
+        unseen_pose (with ``LossWeights.unseen_pose`` > 0): the squared rotation (radians^2) of each
+        limb joint that no labelled keypoint below it constrains (``limb_chains``: a thigh without
+        knee and ankle, a shin without ankle, an upper arm without elbow and wrist, a forearm without
+        wrist), so limbs cut by the frame rest in the A-pose instead of wandering.
         """
         out: dict[str, torch.Tensor] = {}
         if targets.hips_unseen is not None and bool(targets.hips_unseen.any()):
@@ -181,6 +201,13 @@ class Objective:
             pitch = torch.atan2(-up[:, 2], (-up[:, 1]).clamp_min(1e-6))
             excess = torch.relu(pitch.abs() - UPRIGHT_TOLERANCE)
             out["upright"] = torch.where(targets.hips_unseen, excess.square(), torch.zeros_like(excess))
+        if self.weights.unseen_pose > 0 and self._limb_chains:
+            seen = targets.keypoints[..., 2] > 0
+            cost = torch.zeros_like(pose[:, 0, 0])
+            for joint, below in self._limb_chains:
+                unseen = ~seen[:, below].any(-1)
+                cost = cost + torch.where(unseen, pose[:, joint].square().sum(-1), torch.zeros_like(cost))
+            out["unseen_pose"] = cost
         if targets.legs_unseen is not None and bool(targets.legs_unseen.any()):
             mean = self.shape_prior.mean
             d = ((shape[:, : mean.shape[0]] - mean) / 0.05).square().sum(-1)

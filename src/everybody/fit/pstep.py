@@ -22,6 +22,8 @@ from everybody.fit.objective import Objective, Targets
 from everybody.fit.qstep import Theta, theta_distance
 from everybody.losses import camera_scale_positivity
 from everybody.regressor.model import WeightGradRecorder
+from everybody.regressor.spin_adapter import as_prediction
+from everybody.regressor.spin_hmr import HMROutput
 
 
 @dataclass
@@ -176,10 +178,14 @@ def _adam(params: list[torch.Tensor], lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(params, lr=lr)
 
 
-def predict_theta(pred: dict[str, torch.Tensor], targets: Targets, crop_size: int) -> Theta:
-    """Regressor outputs -> Theta in the dataset camera (weak camera -> perspective translation)."""
+def predict_theta(pred: dict[str, torch.Tensor] | HMROutput, targets: Targets, crop_size: int) -> Theta:
+    """Regressor outputs -> Theta in the dataset camera (weak camera -> perspective translation).
+
+    ``pred``: the dict {"pose", "shape", "cam"} of the fitting core's networks, or SPIN's ``HMROutput``
+    (``spin_adapter.as_prediction``); cam is SPIN's weak camera of the crop in either case."""
     from everybody import regressor as reg
 
+    pred = as_prediction(pred)
     transl = reg.cam_to_translation(pred["cam"], targets.boxes, targets.K, crop_size)
     return Theta(pred["pose"], pred["shape"], transl)
 

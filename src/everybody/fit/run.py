@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -26,6 +26,9 @@ from everybody.fit.objective import LossWeights, Objective, RenderSettings, Targ
 from everybody.fit.omr import OMRConfig, omr
 from everybody.fit.pstep import PerSampleRegressor, PStepConfig, p_step, predict_theta
 from everybody.fit.qstep import QStepConfig, SMPLifyConfig, Theta, q_step, smplify
+from everybody.fit.recover import STARTS, RecoveryConfig, recover
+from everybody.fit.setup import FitModels
+from everybody.regressor.spin_adapter import needs_rgb
 
 Method = Literal["regressor", "smplify", "smplify-mean", "eft", "omr"]
 METHODS: tuple[str, ...] = ("regressor", "smplify", "smplify-mean", "eft", "omr")
@@ -73,6 +76,15 @@ class FitConfig:
     mask_crop: int = 128  # px of the square crop where L_shape is rendered
     loss_topology: str = "notoes_collapse10pc"  # mesh used inside the optimisation
     plausibility: Plausibility = field(default_factory=Plausibility)
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)  # fits that did not converge
+    # the body model, its priors and the base network (``everybody.fit.setup``); Anny by default
+    body_model: str = "anny"  # "anny" | "smpl"
+    model_path: str | None = None  # SMPL model file or folder (body_model "smpl")
+    gender: str = "neutral"  # SMPL model gender
+    pose_prior: str = "auto"  # "auto" (Anny's, or "l2" for SMPL) | "anny" | "l2" | "vposer" | "gmm"
+    vposer_path: str | None = None  # VPoser v2 checkpoint file or folder (pose_prior "vposer")
+    gmm_path: str | None = None  # SMPLify's gmm_08.pkl (pose_prior "gmm")
+    checkpoint: str | None = None  # base network: SPIN-layout checkpoint (smpl), project regressor (anny)
 
     @classmethod
     def paper(cls, **kw) -> FitConfig:
@@ -81,12 +93,14 @@ class FitConfig:
 
     @classmethod
     def preset(cls, name: str, **kw) -> FitConfig:
-        """"anny" (default, tuned) or "paper"."""
+        """"anny" (default, tuned), "paper" or "smpl" (the paper's settings with body_model "smpl")."""
         if name == "anny":
             return cls(**kw)
         if name == "paper":
             return cls.paper(**kw)
-        raise ValueError(f"preset {name!r}: expected 'anny' or 'paper'")
+        if name == "smpl":
+            return cls.paper(**{"body_model": "smpl", **kw})
+        raise ValueError(f"preset {name!r}: expected 'anny', 'paper' or 'smpl'")
 
 
 FIT_BOX_PX = 320.0  # crop boxes larger than this are fitted in pixels scaled down to it (Targets)
@@ -116,6 +130,9 @@ def _inside_image(boxes: torch.Tensor, size: torch.Tensor, crop: int) -> torch.T
 def build_targets(batch: dict, regressor: torch.nn.Module, mask_crop: int, device: str) -> Targets:
     """Targets from a ``everybody.data.load_batch`` dict (labels masks; ragged lists allowed).
 
+    ``Targets.proxy`` is the network's input: the keypoint / part maps of ``regressor.proxy``, or
+    for an RGB network (``spin_adapter.needs_rgb``) its image crop (the batch needs ``image``).
+
     A batch may mix images of any size, and part masks with silhouettes. Keypoints, K and boxes
     are rescaled per item to fitting pixels (``Targets.pixel_scale``; 1 unless the crop box
     exceeds ``FIT_BOX_PX``).
@@ -138,7 +155,11 @@ def build_targets(batch: dict, regressor: torch.nn.Module, mask_crop: int, devic
     labels = batch.get("mask")
     kind = batch.get("mask_kind")
     crop_size = regressor.config.crop_size
-    if labels is None:
+    if needs_rgb(regressor):  # an RGB network (SPIN): its own crop of the image
+        if batch.get("image") is None:
+            raise ValueError("the base network takes RGB crops: the batch has no images (load_batch(images=True))")
+        proxy = regressor.encode_input(batch["image"], boxes_img)
+    elif labels is None:
         proxy = reg.encode_proxy(kp, None, boxes_img, crop_size=crop_size, sigma=regressor.config.heatmap_sigma)
     else:
         proxy_labels = _crop_each(labels, boxes_img, crop_size, UNKNOWN)
@@ -213,6 +234,12 @@ def validate_config(cfg: FitConfig) -> None:
             raise ValueError(f"{name}.iters {step.iters!r}: expected an integer in 1..10000")
         if not (isinstance(step.lr, (int, float)) and math.isfinite(step.lr) and 0 < step.lr <= 10):
             raise ValueError(f"{name}.lr {step.lr!r}: expected a number in (0, 10]")
+    rec = cfg.recovery
+    bad = [s for s in rec.starts if s not in STARTS]
+    if bad:
+        raise ValueError(f"recovery.starts {bad!r}: expected names among {', '.join(STARTS)}")
+    if isinstance(rec.iters, bool) or not isinstance(rec.iters, int) or not 1 <= rec.iters <= 10000:
+        raise ValueError(f"recovery.iters {rec.iters!r}: expected an integer in 1..10000")
     if not 16 <= cfg.mask_crop <= 1024:
         raise ValueError(f"mask_crop {cfg.mask_crop!r}: expected 16..1024")
 
@@ -380,36 +407,47 @@ def fit_dataset(
     progress: bool = True,
     limit: int | None = None,
     retry_failed: bool = True,
+    models: FitModels | None = None,
 ) -> dict:
     """Fit every item of ``data_dir`` and write ``out_dir/fits``; returns the summary dict.
+
+    The body model, its priors and the base network are ``models`` when given, else loaded from
+    ``cfg`` (``everybody.fit.setup``: Anny by default, SMPL with ``body_model="smpl"``);
+    ``regressor`` replaces the network only.
 
     ``limit``: only the first ``limit`` items of the dataset (>= 1). Items already fitted with the
     same fingerprint are skipped; failed ones are retried unless ``retry_failed=False``. Raises
     DataError when ``out_dir`` holds fits of another dataset, of another method or settings, or is
     being written by another process; ValueError for settings out of range.
     """
-    import everybody as eb
-    from everybody import regressor as reg
     from everybody.data import Dataset, FitWriter
+    from everybody.fit.setup import as_fit_network, check_models_config, load_fit_models
 
     cfg = cfg or FitConfig()
     validate_config(cfg)
+    check_models_config(cfg)
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size {batch_size!r}: expected an integer >= 1")
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
         raise ValueError(f"limit {limit!r}: expected an integer >= 1 (or None for every item)")
     ds = Dataset(data_dir)
-    net = (regressor or reg.load_default(device=device)).to(device).eval()
+    if models is None:
+        models = load_fit_models(cfg, device, regressor)
+    elif regressor is not None:
+        models = replace(models, regressor=as_fit_network(regressor))
+    net = models.regressor.to(device).eval()
     settings = asdict(cfg)
     limits = settings.pop("plausibility")  # not a fitting setting: in the fingerprint only, so that
     # directories fitted before the checks existed resume (their items, without fingerprints, are refitted)
-    settings_hash = _json_hash({"settings": settings, "plausibility": limits, "regressor": regressor_hash(net)})
+    files = {} if cfg.body_model == "anny" else {  # the user's files by content, not only by path
+        "body": regressor_hash(models.full), "pose_prior": regressor_hash(models.pose_prior)}  # fmt: skip
+    settings_hash = _json_hash({"settings": settings, "plausibility": limits, "regressor": regressor_hash(net), **files})
     writer = FitWriter(out_dir, method=cfg.method, settings=settings, flush_every=batch_size,
                        dataset=str(Path(data_dir).resolve()))  # fmt: skip
     try:
-        body = eb.body.load("anny", topology=cfg.loss_topology, device=device)
-        full = body.full()
-        objective = Objective(body, cfg.weights, cfg.render)
+        body, full = models.body.to(device), models.full.to(device)
+        objective = Objective(body, cfg.weights, cfg.render, pose_prior=models.pose_prior,
+                              shape_prior=models.shape_prior)  # fmt: skip
         prints = {}
         todo = []
         for i in range(len(ds) if limit is None else min(limit, len(ds))):
@@ -431,7 +469,7 @@ def fit_dataset(
                     good.append(i)
                 except ValueError as e:
                     writer.fail(ds.stems[i], e, 0.0, fingerprint=prints[i])
-            good, batch = _load_chunk(ds, good, writer, prints)
+            good, batch = _load_chunk(ds, good, writer, prints, images=needs_rgb(net))
             if good:
                 ctx.fit_isolated(good, batch)
             bar.update(len(chunk))
@@ -461,7 +499,7 @@ class _Run:
 
             for i in good:
                 try:
-                    self._fit([i], load_batch(self.ds, [i], masks="labels", ragged=True))
+                    self._fit([i], load_batch(self.ds, [i], masks="labels", ragged=True, images=needs_rgb(self.net)))
                 except Exception as e1:  # noqa: BLE001
                     self.writer.fail(self.ds.stems[i], f"{type(e1).__name__}: {e1}", 0.0, fingerprint=self.prints[i])
 
@@ -470,6 +508,8 @@ class _Run:
         t0 = time.perf_counter()
         targets = build_targets(batch, self.net, cfg.mask_crop, self.device)
         theta, terms = fit_batch(targets, self.net, self.objective, cfg)
+        rec = cfg.recovery if cfg.method != "regressor" else replace(cfg.recovery, enabled=False)
+        theta, terms, conv = recover(theta, terms, targets, self.objective, rec, cfg.shape_loss)
         with torch.no_grad():
             out = full(theta.pose, theta.shape, theta.transl)
             anthro = full.anthropometry(theta.shape)
@@ -499,6 +539,7 @@ class _Run:
                 fingerprint=self.prints[i],
                 implausible=reasons[b],
             )
+            writer.note(stem, **{k: v[b] for k, v in conv.items()})
             written.append(b)
         if self.viz:
             self._pictures(good, written, out, targets, theta)
@@ -532,24 +573,26 @@ class _Subset:
         return v
 
 
-def _load_chunk(ds, chunk: list[int], writer, prints: dict | None = None) -> tuple[list[int], dict | None]:
-    """Load a batch (ragged: images may differ in size); items that fail to load are recorded as
-    failures and dropped from it."""
+def _load_chunk(
+    ds, chunk: list[int], writer, prints: dict | None = None, images: bool = False
+) -> tuple[list[int], dict | None]:
+    """Load a batch (ragged: images may differ in size; ``images``: with the RGB images, for an RGB
+    network); items that fail to load are recorded as failures and dropped from it."""
     from everybody.data import load_batch
 
     if not chunk:
         return [], None
     prints = prints or {}
     try:
-        return chunk, load_batch(ds, chunk, masks="labels", ragged=True)
+        return chunk, load_batch(ds, chunk, masks="labels", ragged=True, images=images)
     except Exception:  # noqa: BLE001 - find the bad items one by one, record them, go on
         good = []
         for i in chunk:
             try:
-                load_batch(ds, [i], masks="labels")
+                load_batch(ds, [i], masks="labels", images=images)
                 good.append(i)
             except Exception as e:  # noqa: BLE001
                 writer.fail(ds.stems[i], f"{type(e).__name__}: {e}", 0.0, fingerprint=prints.get(i))
         if not good:
             return [], None
-        return good, load_batch(ds, good, masks="labels", ragged=True)
+        return good, load_batch(ds, good, masks="labels", ragged=True, images=images)

@@ -94,8 +94,10 @@ class TrainConfig:
     steps in total (None = epochs); time_limit_s: stop (with a checkpoint) after this much training wall
     time (summed over resumes); the learning-rate schedule then follows the larger of the step and the
     time fraction, so it completes either way (such runs are not bit-reproducible);
-    checkpoint_every: steps between checkpoints (and at each epoch end); regressor: architecture of a
-    new model (a resumed run keeps the checkpoint's); progress: tqdm bar; log_file: also append one
+    max_label_loss: drop the mesh labels whose ``label_loss`` exceeds this number, or with "pNN" those
+    above the NN-th percentile of their dataset (datasets with an ``everybody label`` labels.json, see
+    ``everybody.fit.labels``); checkpoint_every: steps between checkpoints (and at each epoch end);
+    regressor: architecture of a new model (a resumed run keeps the checkpoint's); progress: tqdm bar; log_file: also append one
     JSON line per ``log_every`` steps there.
     """
 
@@ -122,6 +124,7 @@ class TrainConfig:
     max_items: int | None = None
     max_steps: int | None = None
     time_limit_s: float | None = None
+    max_label_loss: float | str | None = None
     checkpoint_every: int = 200
     log_every: int = 20
     log_file: str | None = None
@@ -294,9 +297,14 @@ def _gt_meshes(body: Any, pose: Tensor, shape: Tensor, has_gt: Tensor, chunk: in
     return verts, rest
 
 
-def load_train_data(dirs: Sequence[str], rcfg: RegressorConfig, body: Any, max_items: int | None = None, workers: int = 2) -> TrainData:
-    """Preload and concatenate the datasets ``dirs`` (see ``TrainData``)."""
+def load_train_data(dirs: Sequence[str], rcfg: RegressorConfig, body: Any, max_items: int | None = None, workers: int = 2,
+                    max_label_loss: float | str | None = None) -> TrainData:
+    """Preload and concatenate the datasets ``dirs`` (see ``TrainData``); ``max_label_loss``: see ``TrainConfig``."""
     parts = [_load_dataset(d, rcfg, max_items, workers) for d in dirs]
+    if max_label_loss is not None:
+        from everybody.fit.labels import filter_label_items
+
+        parts = filter_label_items(parts, list(dirs), max_label_loss, quiet=False)
     cat = {k: torch.cat([p[k] for p in parts]) for k in parts[0] if k != "sources"}
     verts, rest = _gt_meshes(body, cat["gt_pose"], cat["gt_shape"], cat["has_gt"])
     sources = [s for p in parts for s in p["sources"]]
@@ -494,7 +502,7 @@ def train(cfg: TrainConfig) -> Path:
     elif ckpt is None:  # parameters refer to the Anny version in use (they hold for every Anny topology)
         rcfg = replace(cfg.regressor, body_model=f"{body.id.split('/')[0]}/anny")
     t0 = time.time()
-    data = load_train_data(cfg.data, rcfg, body, cfg.max_items, cfg.num_workers)
+    data = load_train_data(cfg.data, rcfg, body, cfg.max_items, cfg.num_workers, cfg.max_label_loss)
     load_s = time.time() - t0
     reg = Regressor(rcfg, mean_root=body.upright_orient, mean_shape=body.mean_shape(1)[0]).to(device)
     body = body.to(device)

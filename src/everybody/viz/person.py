@@ -74,7 +74,8 @@ MESH_FORMATS = ("obj", "ply", "glb")
 # keypoint_score the mean detector score of the 17 keypoints (when the dataset has them)
 COLUMNS = (
     "stem", "status", "source", "height_m", "chest_m", "waist_m", "hip_m", "mass_kg", "bmi", "scale",
-    "scale_factor", "silhouette_iou", "keypoint_error_px", "keypoint_score", "mesh", "warnings", "error",
+    "scale_factor", "silhouette_iou", "keypoint_error_px", "keypoint_score", "converged", "mesh", "warnings",
+    "error",
 )  # fmt: skip
 PRIOR_SCALE = "model prior (no --height given)"
 VIEW_HEIGHT = 560  # px, front and side views (rendered 2x supersampled)
@@ -321,7 +322,8 @@ def write_person_outputs(
         stem = item["stem"]
         row: dict[str, Any] = {k: None for k in COLUMNS}
         row.update(stem=stem, status=item["status"], error=item.get("error"), warnings=[], pictures={},
-                   losses=dict(item.get("losses") or {}), seconds=item.get("seconds"), image=None)  # fmt: skip
+                   losses=dict(item.get("losses") or {}), seconds=item.get("seconds"), image=None,
+                   converged=item.get("converged"), recovered_from=item.get("recovered_from") or None)  # fmt: skip
         if item["status"] != "ok":
             rows.append(row)
             continue
@@ -449,6 +451,9 @@ def _one_person(
     row["keypoint_error_frac"] = q["keypoint_error_frac"]
     row["keypoint_score"] = float(np.mean(scores)) if scores else None
     warnings += person_warnings(q, it.keypoints, it.bbox, (H, W), scores, is_photo=src is not None)
+    if row.get("converged") is False:
+        warnings.append("fit did not converge (2D keypoint residual, L_shape or pose prior above the recovery "
+                        "thresholds, also after refitting from other starts); pose and shape are uncertain")
     row["warnings"] = warnings
     if not pictures:
         return

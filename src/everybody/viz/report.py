@@ -166,7 +166,12 @@ def _person(row: Mapping[str, Any], k: int, root: Path) -> str:
     if frac is not None:
         kp += _e(f" ({100 * float(frac):.1f} % of size)")
     ratio = row.get("mask_area_ratio")
+    conv = row.get("converged")
+    converged = "&ndash;" if conv is None else ("yes" if conv else "no")
+    if row.get("recovered_from"):
+        converged += _e(f" (refitted from the {row['recovered_from']} start)")
     for label, val in (
+        ("Converged", converged),
         ("Silhouette IoU", _num(row.get("silhouette_iou"), 1, "", 2)),
         ("Outline area / fitted", _num(ratio, 1, "", 2)),
         ("Median keypoint error", kp),
