@@ -120,6 +120,23 @@ def bench_hard(model, batch: int, size: int, repeats: int) -> dict:
     return {"ms_per_call": round(ms, 2), "ms_per_image": round(ms / batch, 3)}
 
 
+def bench_hard_backends(model, repeats: int) -> dict:
+    """Hard rasterisation (``render.hard.rasterize``), warp kernel against the torch reference,
+    timed alternately: 256 px at B=16 and a photo-sized overlay (1200 x 1000 px, B=1)."""
+    from everybody.render.hard import rasterize
+
+    out = {}
+    for name, batch, size in (("full_256px_B16", 16, 256), ("full_1200x1000px_B1", 1, 1200)):
+        pix, depth = _scene(model, batch, size)
+        hw = (size, size * 5 // 6) if batch == 1 else (size, size)
+        fns = {be: (lambda be=be, pix=pix, depth=depth, hw=hw: rasterize(pix, depth, model.faces, hw, backend=be))
+               for be in ("kernel", "torch")}  # fmt: skip
+        ms = _interleaved(fns, repeats)
+        out[name] = {"kernel_ms": round(ms["kernel"], 2), "torch_ms": round(ms["torch"], 2),
+                     "speedup": round(ms["torch"] / ms["kernel"], 2)}  # fmt: skip
+    return out
+
+
 def _body_step(model, batch: int):
     g = torch.Generator().manual_seed(2)
     pose0 = model.zero_pose(batch) + 0.15 * torch.randn(batch, model.num_joints, 3, generator=g)
@@ -169,6 +186,7 @@ def main() -> None:
                 res["soft_fwd_bwd"][f"{name}_{size}px_B{batch}"] = bench_soft(model, batch, size, reps)
     res["hard_labels_full_256px_B16"] = bench_hard(full, 16, 256, max(3, args.repeats // 2 + 1))
     res["hard_labels_full_256px_B1"] = bench_hard(full, 1, 256, args.repeats)
+    res["hard_backends"] = bench_hard_backends(full, max(3, args.repeats // 2 + 1))
     body_ms = bench_body(coarse, 16, args.repeats)
     res["body_coarse_fwd_bwd_B16_ms"] = round(body_ms, 2)
     soft_ms = bench_soft(coarse, 16, 256, args.repeats)["ms_per_call"]

@@ -17,10 +17,11 @@ A training checkpoint that is still being written to (``/work/data/wide.pt``) is
 to one step; its label becomes ``<label>-<step>``.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/eval_regressor_wide.py \
-        --checkpoint wide=/work/data/wide.pt --out benchmarks/results/regressor-wide-<steps>.json
+        --checkpoint wide=/work/data/wide.pt --out 'benchmarks/results/regressor-wide-{step}.json'
     .venv/bin/python benchmarks/eval_regressor_wide.py --out benchmarks/results/regressor-wide-baseline.json
 
-Fits go to ``--work/<label>/<split dir>`` and are reused when complete (same snapshot, same data).
+Fits go to ``--work/<label>/<split dir>``, made afresh on every run (so that every checkpoint of one run
+is scored by the same code and fit settings; the shipped one is refitted too).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import argparse
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -99,7 +101,7 @@ def main() -> None:
     ap.add_argument("--snapshots", default="/work/data/snapshots", help="frozen copies of training checkpoints")
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--splits", default=",".join(s[0] for s in SPLITS), help="subset of split names")
-    ap.add_argument("--out", help="also write the JSON here")
+    ap.add_argument("--out", help="also write the JSON here ('{step}': the last training checkpoint's step)")
     args = ap.parse_args()
 
     os.environ.update(_env())
@@ -143,6 +145,8 @@ def main() -> None:
         entry["splits"] = {}
         for name, *_ in wanted:
             fits = Path(args.work) / label / data[name].name
+            if fits.exists():  # fresh fits: all checkpoints of one run are scored with the same code and settings
+                shutil.rmtree(fits)
             t0 = time.time()
             r = _run([*EVERYBODY, "fit", str(data[name]), "--out", str(fits), "--method", "regressor", *fit_ckpt], log)
             if r.returncode != 0:
@@ -163,8 +167,11 @@ def main() -> None:
     text = json.dumps(result, indent=1)
     print(text)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text + "\n")
+        steps = [e["step"] for e in result["checkpoints"].values() if e["step"] is not None]
+        out = Path(args.out.format(step=steps[-1] if steps else "shipped"))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
+        print(f"written: {out}", file=log)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@
 # Environment: SESSION_S (default 14400 s = 4 h; 0 = no limit), DATA (default /work/data).
 # Progress is also in the checkpoint's history (one record per 20 steps): `status` prints the last.
 # Then: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/eval_regressor_wide.py --checkpoint wide=$DATA/wide.pt \
-#         --out benchmarks/results/regressor-wide-<step>.json   (validation seeds only)
+#         --out 'benchmarks/results/regressor-wide-{step}.json'   (validation seeds only)
 set -euo pipefail
 
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"

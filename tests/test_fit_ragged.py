@@ -9,6 +9,7 @@ import torch
 from everybody.data import Dataset, DatasetWriter, load_batch, read_fits
 from everybody.data.synth import SynthConfig, generate
 from everybody.fit import FitConfig, QStepConfig, build_targets, fit_dataset
+from everybody.fit.recover import RecoveryConfig
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,7 @@ def mixed(tmp_path_factory):
 
 
 def test_mixed_batch_fits_every_item(mixed, tmp_path):
-    cfg = FitConfig(method="smplify", q_step=QStepConfig(iters=3, lr=1e-2))
+    cfg = FitConfig(method="smplify", q_step=QStepConfig(iters=3, lr=1e-2), recovery=RecoveryConfig(iters=2))
     summary = fit_dataset(mixed, tmp_path / "f", cfg, batch_size=4, progress=False)
     assert [it["status"] for it in summary["items"]] == ["ok"] * 4, summary["items"]
     fits = read_fits(tmp_path / "f")

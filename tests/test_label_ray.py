@@ -33,6 +33,7 @@ from everybody.fit.label_ray import RayConfig, fit_pool_ray
 from everybody.fit.labels import keep_labels, label_pool, parse_label_rule
 from everybody.fit.pstep import PStepConfig
 from everybody.fit.qstep import QStepConfig
+from everybody.fit.recover import RecoveryConfig
 from everybody.fit.run import FitConfig
 
 N = 6
@@ -42,7 +43,7 @@ TOL = 1e-4  # metres
 
 def _fast() -> FitConfig:
     return FitConfig(schedule="1P1Q", p_step=PStepConfig(iters=2, lr=1e-4, trainable="head"),
-                     q_step=QStepConfig(iters=2, lr=1e-2))  # fmt: skip
+                     q_step=QStepConfig(iters=2, lr=1e-2), recovery=RecoveryConfig(iters=2))  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -245,6 +246,7 @@ import sys, time
 from everybody.fit import label_ray
 from everybody.fit.labels import label_pool
 from everybody.fit.pstep import PStepConfig
+from everybody.fit.recover import RecoveryConfig
 from everybody.fit.qstep import QStepConfig
 from everybody.fit.run import FitConfig
 
@@ -255,7 +257,7 @@ def slow_commit(*args, **kw):  # a slow driver, so that the test can kill it bet
     return n
 label_ray._commit = slow_commit
 cfg = FitConfig(schedule="1P1Q", p_step=PStepConfig(iters=2, lr=1e-4, trainable="head"),
-                q_step=QStepConfig(iters=2, lr=1e-2))
+                q_step=QStepConfig(iters=2, lr=1e-2), recovery=RecoveryConfig(iters=2))
 label_pool(sys.argv[1], sys.argv[2], cfg, ray=label_ray.RayConfig(workers=2, flush_interval_s=0), batch_size=1,
            progress=False)
 """
@@ -298,7 +300,7 @@ def test_without_ray_label_works_in_one_process(pool, single, tmp_path, monkeypa
     monkeypatch.setattr(label_ray, "ray_available", lambda: False)
     out = tmp_path / "lab"
     r = CliRunner().invoke(app, ["label", str(pool), "--out", str(out), "--workers", "2", "--batch", "3",
-                                 "--schedule", "1P1Q"])  # fmt: skip
+                                 "--schedule", "1P1Q", "--no-recover"])  # fmt: skip
     assert r.exit_code == 1, r.output  # 1: the corrupt item was dropped
     assert "Ray is not installed" in r.output and "everybody[distributed]" in r.output
     lab = _labels(out)

@@ -58,8 +58,8 @@ def test_recover_picks_the_flip_and_converges(item, anny_coarse):
     net = reg.load_default()
     targets = build_targets(load_batch(ds, [0, 1]), net, 64, "cpu")
     objective = Objective(anny_coarse)
-    gt, terms = fit_batch(targets, net, objective, FitConfig(method="smplify", q_step=QStepConfig(iters=60, lr=1e-2)))
-    cfg = RecoveryConfig(starts=("stay", "flip"), iters=40)
+    gt, terms = fit_batch(targets, net, objective, FitConfig(method="smplify", q_step=QStepConfig(iters=40, lr=1e-2)))
+    cfg = RecoveryConfig(starts=("stay", "flip"), iters=30)
     assert all(diagnose(gt, terms, targets, objective, cfg)["converged"])  # a good fit converges
     bad = Theta(flipped(gt.pose, body_up(anny_coarse)), gt.shape, gt.transl)  # turned around
     terms = objective.terms(bad.pose, bad.shape, bad.transl, targets, True)

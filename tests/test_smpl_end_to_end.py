@@ -118,7 +118,7 @@ def dataset(files: dict[str, Path]) -> Path:
     return out
 
 
-FAST = ["--method", "omr", "--schedule", "1P1Q", "--iters", "2", "--batch", "2"]
+FAST = ["--method", "omr", "--schedule", "1P1Q", "--iters", "2", "--batch", "2", "--no-recover"]
 
 
 def _fit(files: dict[str, Path], data: Path, out: Path, *extra: str):

@@ -1,4 +1,4 @@
-"""The paper's comparison (Table 1 / Table 3 analogues) on synthetic splits with exact ground truth.
+"""The paper's comparison (Table 1 / Table 2 analogues) on synthetic splits with exact ground truth.
 
 Every method starts from the same shipped regressor. Datasets are made once and reused from
 ``$EVERYBODY_CACHE/data/<split>-n<N>-s<seed>`` (``<split>-wide-n<N>-s<seed>`` for the wide pose and
@@ -26,7 +26,7 @@ TABLE1: tuple[tuple[str, str, bool, dict], ...] = (
     ("omr", "omr", False, {}),
     ("omr+shape", "omr", True, {}),
 )
-TABLE3: tuple[tuple[str, str, bool, dict], ...] = (
+TABLE2_SHAPE: tuple[tuple[str, str, bool, dict], ...] = (  # Table 2's iterations, with L_shape
     ("regressor", "regressor", False, {}),
     ("smplify-20", "smplify", True, {"q_iters": 20}),
     ("smplify-100", "smplify", True, {"q_iters": 100}),
@@ -35,7 +35,10 @@ TABLE3: tuple[tuple[str, str, bool, dict], ...] = (
     ("omr-1P1Q", "omr", True, {"schedule": "1P1Q"}),
     ("omr-5P4Q", "omr", True, {"schedule": "5P4Q"}),
 )
-TABLE_KEYS = ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_torso", "pve_t_legs", "pve_t_arms", "pve_t_head", "miou")
+TABLE_KEYS = ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_sc", "pve_t_torso", "pve_t_legs", "pve_t_arms", "pve_t_head",
+              "miou")  # fmt: skip
+# per-item percentiles reported beside the means (benchmark rows: "<key>_median", "<key>_p90")
+PERCENTILE_KEYS = ("pa_mpjpe", "pve_t", "pve_t_sc")
 
 
 def dataset_dir(
@@ -79,12 +82,12 @@ def run_benchmark(
     methods: list[str] | None = None,
     poses: str = "standard",
 ) -> dict:
-    """Run every method of Table 1 (``study="methods"``) or Table 3 (``"iterations"``) and evaluate
+    """Run every method of Table 1 (``study="methods"``) or Table 2 (``"iterations"``, with L_shape) and evaluate
     on a ``poses`` ("standard" | "wide") split."""
     from everybody import regressor as reg
     from everybody.evaluate import evaluate
 
-    rows = TABLE1 if study == "methods" else TABLE3
+    rows = TABLE1 if study == "methods" else TABLE2_SHAPE
     if methods:
         rows = tuple(r for r in rows if r[0] in methods)
     data = dataset_dir(split, n, seed, root, poses=poses)
@@ -101,25 +104,78 @@ def run_benchmark(
         wall = time.perf_counter() - t0
         ev = evaluate(fits, data, device=device, progress=False)
         row = {k: ev["mean"].get(k) for k in ev["mean"]}
+        row.update(_percentiles(ev["items"]))
         row["sec_per_item"] = wall / max(n, 1)
         row["failures"] = len(ev["failures"])
         results[label] = row
     return {"split": split, "poses": poses, "n": n, "seed": seed, "study": study, "methods": results}
 
 
+def _percentiles(items: list[dict]) -> dict[str, float | None]:
+    """Median and 90th percentile over items of each ``PERCENTILE_KEYS`` metric (None if undefined)."""
+    import numpy as np
+
+    out: dict[str, float | None] = {}
+    for k in PERCENTILE_KEYS:
+        v = np.asarray([it[k] for it in items if it.get(k) is not None], dtype=float)
+        out[f"{k}_median"] = float(np.median(v)) if v.size else None
+        out[f"{k}_p90"] = float(np.percentile(v, 90)) if v.size else None
+    return out
+
+
 def format_benchmark(res: dict) -> str:
-    """Paper-style table: one row per method, metrics in mm (mIoU in [0, 1]) and seconds per image."""
-    keys = (*TABLE_KEYS, "sec_per_item")
-    head = f"{'method':<15}" + "".join(f"{k:>13}" for k in keys)
+    """Paper-style table: one row per method, metrics in mm (mIoU in [0, 1]) and seconds per image;
+    PA-MPJPE, PVE-T and PVE-T-SC also as median and 90th percentile over items."""
+    keys = (*TABLE_KEYS, *(f"{k}_{q}" for k in PERCENTILE_KEYS for q in ("median", "p90")), "sec_per_item")
+    width = {k: max(13, len(k) + 2) for k in keys}
+    head = f"{'method':<15}" + "".join(f"{k:>{width[k]}}" for k in keys)
     poses = res.get("poses", "standard")
     lines = [f"split={res['split']} poses={poses} n={res['n']} seed={res['seed']}", head, "-" * len(head)]
     for label, row in res["methods"].items():
         cells = []
         for k in keys:
-            v = row.get(k)
-            cells.append(f"{'-':>13}" if v is None else f"{v:>13.3f}" if k in ("miou", "sec_per_item") else f"{v:>13.1f}")
+            v, w = row.get(k), width[k]
+            cells.append(f"{'-':>{w}}" if v is None else f"{v:>{w}.3f}" if k in ("miou", "sec_per_item") else f"{v:>{w}.1f}")
         lines.append(f"{label:<15}" + "".join(cells))
     return "\n".join(lines)
+
+
+def plot_figure4(results: list[dict], path: Path) -> Path:
+    """The paper's Figure 4 analogue: MPJPE (x) against PVE-T (y), mm, one point per method and
+    split, from ``run_benchmark`` results (``study="methods"``); written as a PNG (matplotlib)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from everybody.io_utils import atomic_write_bytes
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=120)
+    markers = {"obese": "o", "standard": "s"}
+    labels = [label for res in results for label in res["methods"]]
+    colours = {lab: plt.cm.tab10(i % 10) for i, lab in enumerate(dict.fromkeys(labels))}
+    for res in results:
+        for label, row in res["methods"].items():
+            if row.get("mpjpe") is None or row.get("pve_t") is None:
+                continue
+            ax.scatter(row["mpjpe"], row["pve_t"], marker=markers.get(res["split"], "^"), s=60,
+                       color=colours[label], edgecolor="black", linewidth=0.5, zorder=3)  # fmt: skip
+            ax.annotate(label, (row["mpjpe"], row["pve_t"]), textcoords="offset points", xytext=(5, 4), fontsize=7)
+    for split, m in markers.items():
+        if any(r["split"] == split for r in results):
+            ax.scatter([], [], marker=m, color="white", edgecolor="black", label=f"{split} split")
+    ax.set_xlabel("MPJPE (mm)")
+    ax.set_ylabel("PVE-T (mm)")
+    ax.set_title("Pose error against shape error (the paper's Figure 4)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def save_json(res: dict, path: Path) -> None:
@@ -239,6 +295,7 @@ def run_real_benchmark(
         else:
             ev = evaluate(fits, data, device=device, progress=False)
             row = {k: ev["mean"].get(k) for k in ev["mean"]}
+        row.update(_percentiles(ev["items"]))
         row["sec_per_item"] = wall / max(n, 1)
         row["failures"] = len(ev["failures"])
         results[label] = row

@@ -272,6 +272,8 @@ def fit(
     focal: float = typer.Option(None, help="photos: focal length in pixels (default: EXIF, else max(W, H))"),
     parts: str = typer.Option("auto", help="photos: mask per person, auto | keypoints | silhouette"),
     max_people: int = typer.Option(6, help="photos: people per photo at most"),
+    recover: bool = typer.Option(True, "--recover/--no-recover",
+                                 help="refit the items whose fit did not converge from other starts"),
 ) -> None:
     """Fit a body mesh to every person: of a dataset (keypoints + masks), or of photos (detected first).
 
@@ -304,6 +306,8 @@ def fit(
         _fail(e)
     if iters is not None:
         cfg = replace(cfg, p_step=replace(cfg.p_step, iters=iters), q_step=replace(cfg.q_step, iters=iters))
+    if not recover:
+        cfg = replace(cfg, recovery=replace(cfg.recovery, enabled=False))
     if p_lr is not None:
         cfg = replace(cfg, p_step=replace(cfg.p_step, lr=p_lr))
     if q_lr is not None:
@@ -417,6 +421,8 @@ def label(
     vposer_path: Path = typer.Option(None, "--vposer-path", help="--pose-prior vposer: VPoser v2 folder or .ckpt"),
     gmm_path: Path = typer.Option(None, "--gmm-path", help="--pose-prior gmm: SMPLify's gmm_08.pkl"),
     checkpoint: Path = typer.Option(None, help="--body smpl: SPIN-layout checkpoint (required)"),
+    recover: bool = typer.Option(True, "--recover/--no-recover",
+                                 help="refit the items whose fit did not converge from other starts"),
 ) -> None:
     """Make mesh labels for a 2D-only dataset with OMR (then: everybody train --data train,OUT/dataset).
 
@@ -439,6 +445,10 @@ def label(
         _fail(ValueError("--body smpl: labels in one process (drop --workers / --ray-address)"))
     label_cfg = FitConfig.preset("smpl", schedule=schedule, shape_loss=shape_loss, **body_kw) if body_kw else \
         FitConfig(schedule=schedule, shape_loss=shape_loss)  # fmt: skip
+    if not recover:
+        from dataclasses import replace
+
+        label_cfg = replace(label_cfg, recovery=replace(label_cfg.recovery, enabled=False))
     ray_cfg = None
     if workers is not None or ray_address is not None:
         if not lr.ray_available():
@@ -503,7 +513,7 @@ def benchmark(
     split: str = typer.Option("obese", help="obese | standard"),
     n: int = typer.Option(100, help="items"),
     seed: int = typer.Option(1, help="dataset seed (test seeds: 1 obese, 2 standard)"),
-    study: str = typer.Option("methods", help="methods (Table 1) | iterations (Table 3)"),
+    study: str = typer.Option("methods", help="methods (Table 1) | iterations (Table 2)"),
     batch: int = typer.Option(32),
     as_json: bool = typer.Option(False, "--json", help="print JSON"),
     device: str = typer.Option("cpu"),
@@ -521,6 +531,10 @@ def benchmark(
     vposer_path: Path = typer.Option(None, "--vposer-path", help="--pose-prior vposer: VPoser v2 folder or .ckpt"),
     gmm_path: Path = typer.Option(None, "--gmm-path", help="--pose-prior gmm: SMPLify's gmm_08.pkl"),
     checkpoint: Path = typer.Option(None, help="--dataset: SPIN-layout checkpoint (the base network)"),
+    plot: Path = typer.Option(None, "--plot", help="write the paper's Figure 4 (MPJPE against PVE-T) as a PNG"),
+    plot_with: list[Path] = typer.Option(None, "--plot-with",
+                                         help="--plot: also draw the methods of these saved `--json` results "
+                                              "(e.g. the other split); repeatable"),  # fmt: skip
 ) -> None:
     """Run all methods from the shipped regressor on a synthetic split and print the paper-style table;
     with --dataset, the paper's Table 1 (SSP-3D) or Table 2 (Human3.6M) from a SPIN network and SMPL."""
@@ -539,13 +553,31 @@ def benchmark(
     _check_range("--n", n, 1, 100_000)
     _check_range("--batch", batch, 1, 1024)
     device = _check_device(device)
+    others = [_read_results(p) for p in plot_with or []]
+    if plot is not None and study != "methods":
+        _fail(ValueError("--plot: Figure 4 plots the methods study (--study methods)"))
     try:
         res = run_benchmark(
             split, n, seed, study=study, batch_size=batch, device=device, progress=not as_json, poses=poses
         )
+        if plot is not None:
+            from everybody.benchmark import plot_figure4
+
+            plot_figure4([res, *others], plot)
     except (ValueError, OSError) as e:
         _fail(e)
     typer.echo(json.dumps(res, indent=1) if as_json else format_benchmark(res))
+
+
+def _read_results(path: Path) -> dict:
+    """A saved ``everybody benchmark --json`` result (methods study), or a usage error naming the file."""
+    try:
+        res = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        _fail(ValueError(f"--plot-with {path}: not a readable JSON file ({type(e).__name__}: {e})"))
+    if not isinstance(res, dict) or not isinstance(res.get("methods"), dict) or "split" not in res:
+        _fail(ValueError(f"--plot-with {path}: expected `everybody benchmark --json` output (keys split, methods)"))
+    return res
 
 
 def _real_benchmark(dataset: str, root: Path | None, work: Path | None, limit: int | None, batch: int, device: str,

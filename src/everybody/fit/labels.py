@@ -4,7 +4,7 @@
 with ``ray=RayConfig(...)``, ``everybody.fit.label_ray``) and writes ``OUT/dataset``: an ordinary
 dataset directory (FORMAT.md) whose annotations.json, masks/ and images/ are the pool's and whose
 ``gt/<stem>.npz`` are the successful ("ok") fits. ``everybody train --data train,OUT/dataset``
-then retrains a regressor on the biased set plus the pseudo-labels (the paper's Tables 4-5).
+then retrains a regressor on the biased set plus the pseudo-labels (the paper's Table 3).
 
 Label quality. Every label carries its fit's final losses: ``gt/<stem>.npz`` holds the extension
 key ``label_losses`` (JSON text) and ``OUT/dataset/labels.json`` an entry per pool item:

@@ -106,7 +106,9 @@ class LossWeights:
     cam_scale: float = 1.0
     upright: float = 3000.0  # items without hips: torso pitch beyond UPRIGHT_TOLERANCE, radians^2
     unseen_shape: float = 10.0  # items without legs: the phenotypes held at the prior's mean
-    unseen_pose: float = 0.0  # limb joints no keypoint constrains: rotation held at the A-pose, radians^2
+    # limb joints no keypoint constrains: rotation held at the A-pose, radians^2. Off: on the wide
+    # validation split (seed 204) weights 10 / 50 gave PA-MPJPE 61.6 / 62.2 mm against 61.9 (noise)
+    unseen_pose: float = 0.0
 
 
 @dataclass
@@ -138,7 +140,7 @@ class Objective:
         ref = self.body.faces
         self.pose_prior = (self.pose_prior if self.pose_prior is not None else AnnyPosePrior()).to(ref.device)
         self.shape_prior = (self.shape_prior if self.shape_prior is not None else AnnyShapePrior()).to(ref.device)
-        self._limb_chains = limb_chains(list(self.body.joint_names))
+        self._limb_chains = limb_chains(list(getattr(self.body, "joint_names", ())))
 
     def terms(
         self,
