@@ -120,8 +120,11 @@ run() {
     if [ $((SECONDS - last_status)) -ge 900 ]; then
       echo; echo "[$(ts)] $(status 2>&1 | grep -E '^(checkpoint|last)' | tr '\n' ' ')"; last_status=$SECONDS
     fi
-    if { [ "$SESSION_S" -gt 0 ] && [ $((SECONDS - t0)) -ge "$SESSION_S" ]; } || [ -f "$STOP_FILE" ]; then
-      echo; echo "[$(ts)] session limit or stop file: waiting for the next checkpoint, then SIGTERM"
+    local why=""
+    if [ "$SESSION_S" -gt 0 ] && [ $((SECONDS - t0)) -ge "$SESSION_S" ]; then why="session limit ($SESSION_S s)"; fi
+    if [ -f "$STOP_FILE" ]; then why="stop file $STOP_FILE ($(stat -c '%y' "$STOP_FILE"))"; fi
+    if [ -n "$why" ]; then
+      echo; echo "[$(ts)] $why after $((SECONDS - t0)) s: waiting for the next checkpoint, then SIGTERM"
       local m0; m0=$(mtime)
       while kill -0 "$pid" 2>/dev/null && [ "$(mtime)" = "$m0" ]; do sleep 2; done
       sleep 1

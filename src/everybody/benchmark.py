@@ -187,15 +187,7 @@ def save_json(res: dict, path: Path) -> None:
 # ------------------------------------------------------------------------------------------ real data
 
 # Table 2 of the paper (Human3.6M, no part masks: no L_shape): iterations per step 20 vs 100.
-TABLE2: tuple[tuple[str, str, bool, dict], ...] = (
-    ("regressor", "regressor", False, {}),
-    ("smplify-20", "smplify", False, {"q_iters": 20}),
-    ("smplify-100", "smplify", False, {"q_iters": 100}),
-    ("eft-20", "eft", False, {"p_iters": 20}),
-    ("eft-100", "eft", False, {"p_iters": 100}),
-    ("omr-1P1Q", "omr", False, {"schedule": "1P1Q"}),
-    ("omr-5P4Q", "omr", False, {"schedule": "5P4Q"}),
-)
+TABLE2: tuple[tuple[str, str, bool, dict], ...] = tuple((lab, m, False, over) for lab, m, _, over in TABLE2_SHAPE)
 REAL_TABLES: dict[str, tuple[tuple[str, str, bool, dict], ...]] = {"ssp3d": TABLE1, "h36m": TABLE2}
 REAL_KEYS: dict[str, tuple[str, ...]] = {
     "ssp3d": ("pve_t", "pve_t_torso", "pve_t_legs", "pve_t_arms", "pve_t_head", "pa_mpjpe", "mpjpe", "fb_acc"),

@@ -680,10 +680,22 @@ def convert_cmd(
 
 
 def main() -> None:
+    """The ``everybody`` entry point. When a command has finished (every file it writes is written
+    atomically and closed), the process ends without the interpreter's teardown of torch, warp and
+    mediapipe (about a second); stdout and stderr are flushed first."""
+    import os
+
     try:
         app()
     except KeyboardInterrupt:
         sys.exit(130)
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if isinstance(e.code, str):
+            print(e.code, file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
 
 
 if __name__ == "__main__":

@@ -399,21 +399,7 @@ def flip(kps: T, fmt: str, width: float | None = None) -> T:
 
 # SPIN's 24 "ground-truth" joints (nkolot/SPIN constants.JOINT_NAMES[25:]), the order of the
 # ``part`` (24, 3) and ``S`` (24, 4) arrays of SPIN's dataset npz files (H36M, MPII, LSP, COCO).
-SPIN24_NAMES: tuple[str, ...] = (
-    "right_ankle",
-    "right_knee",
-    "right_hip",
-    "left_hip",
-    "left_knee",
-    "left_ankle",
-    "right_wrist",
-    "right_elbow",
-    "right_shoulder",
-    "left_shoulder",
-    "left_elbow",
-    "left_wrist",
-    "upper_neck",  # SPIN "Neck (LSP)"
-    "head_top",  # SPIN "Top of Head (LSP)"
+SPIN24_NAMES: tuple[str, ...] = LSP14_NAMES + (  # the first 14: LSP's order ("Neck (LSP)", "Top of Head (LSP)")
     "pelvis",  # SPIN "Pelvis (MPII)"
     "thorax",  # SPIN "Thorax (MPII)"
     "spine",  # SPIN "Spine (H36M)"

@@ -203,6 +203,19 @@ def _mirror(rv: Tensor) -> Tensor:
     return rv * rv.new_tensor([1.0, -1.0, -1.0])
 
 
+def merge_families(base: dict[str, Tensor], families: list[dict[str, Tensor]], fam: Tensor) -> dict[str, Tensor]:
+    """Per-item angles: each item takes, for every key, the value of its own family's dict
+    (``families[fam[b]]``) where that family sets the key, else the shared ``base`` value."""
+    params = {}
+    for key, val in base.items():
+        for k, fp in enumerate(families):
+            if key in fp:
+                sel = (fam == k).view(-1, *([1] * (val.ndim - 1)))
+                val = torch.where(sel, fp[key], val)
+        params[key] = val
+    return params
+
+
 class PoseSampler:
     """Turns uniforms into plausible Anny poses (B, 22, 3); see the module docstring.
 
@@ -321,14 +334,7 @@ class PoseSampler:
             params = self._safe(cur, base)
             fam = torch.full_like(fam, -1)
         else:
-            params = {}
-            for key in base:
-                val = base[key]
-                for k, fp in enumerate(fams):
-                    if key in fp:
-                        sel = (fam == k).view(-1, *([1] * (val.ndim - 1)))
-                        val = torch.where(sel, fp[key], val)
-                params[key] = val
+            params = merge_families(base, fams, fam)
         return self._to_pose(params), fam
 
     def _common(self, c: _Cursor) -> dict[str, Tensor]:

@@ -107,6 +107,7 @@ from everybody.data.poses import (
     _Cursor,
     _dir_elev_plane,
     _dir_flex_abd,
+    merge_families,
 )
 
 __all__ = [
@@ -315,14 +316,7 @@ class WidePoseSampler(PoseSampler):
             params = self._safe(cur, base)
             fam = torch.full_like(fam, -1)
         else:
-            params = {}
-            for key in base:
-                val = base[key]
-                for k, fp in enumerate(fams):
-                    if key in fp:
-                        sel = (fam == k).view(-1, *([1] * (val.ndim - 1)))
-                        val = torch.where(sel, fp[key], val)
-                params[key] = val
+            params = merge_families(base, fams, fam)
         return self._to_pose(params), fam
 
     def _common(self, c: _Cursor) -> dict[str, Tensor]:
