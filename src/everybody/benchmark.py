@@ -287,7 +287,8 @@ def run_real_benchmark(
         else:
             ev = evaluate(fits, data, device=device, progress=False)
             row = {k: ev["mean"].get(k) for k in ev["mean"]}
-        row.update(_percentiles(ev["items"]))
+        if "items" in ev:  # per-item figures (the 3D-keypoint scoring of h36m has none)
+            row.update(_percentiles(ev["items"]))
         row["sec_per_item"] = wall / max(n, 1)
         row["failures"] = len(ev["failures"])
         results[label] = row
