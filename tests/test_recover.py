@@ -89,3 +89,22 @@ def test_summary_records_convergence(item, tmp_path):
         assert it["recovered_from"] in ("", "flip", "mirror", "reset", "stay")
     with pytest.raises(ValueError, match="recovery.starts"):
         fit_dataset(item, tmp_path / "g", FitConfig(recovery=RecoveryConfig(starts=("nope",))), progress=False)
+
+
+def test_unseen_limbs_prior(item, anny_coarse):
+    """LossWeights.unseen_pose holds limb joints that no keypoint below them constrains."""
+    from everybody import regressor as reg
+    from everybody.fit.objective import LossWeights
+
+    ds = Dataset(item)
+    targets = build_targets(load_batch(ds, [0, 1]), reg.load_default(), 64, "cpu")
+    targets.keypoints[0, [13, 15], 2] = 0.0  # item 0: left knee and ankle unlabelled
+    objective = Objective(anny_coarse, weights=LossWeights(unseen_pose=1.0))
+    pose = anny_coarse.zero_pose(2)
+    pose[:, 0] = anny_coarse.upright_orient
+    left_thigh = ANNY_BODY_JOINTS.index("upperleg01.L")
+    pose[:, left_thigh] = torch.tensor([0.5, 0.0, 0.0])
+    terms = objective.terms(pose, anny_coarse.mean_shape(2), torch.tensor([[0.0, 0.0, 3.0]] * 2), targets, False)
+    assert abs(float(terms["unseen_pose"][0]) - 0.25) < 1e-6 and float(terms["unseen_pose"][1]) == 0.0
+    assert "unseen_pose" not in Objective(anny_coarse).terms(pose, anny_coarse.mean_shape(2),
+                                                             torch.tensor([[0.0, 0.0, 3.0]] * 2), targets, False)

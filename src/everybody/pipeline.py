@@ -80,16 +80,19 @@ def fit_photos(
             "report": str(report), "seconds": {k: round(v, 3) for k, v in seconds.items()}}  # fmt: skip
 
 
-def _prefetch(cfg: FitConfig, device: str, regressor: torch.nn.Module | None) -> torch.nn.Module:
-    """Load the regressor (unless given), the fit's and the outputs' Anny meshes and the warp
-    kernels into this process's caches; returns the regressor."""
+def _prefetch(cfg: FitConfig, device: str, regressor: torch.nn.Module | None) -> torch.nn.Module | None:
+    """Load the warp kernels and, for the default Anny setting, the shipped regressor (unless one
+    is given or ``cfg.checkpoint`` names another) and the fit's and outputs' Anny meshes into this
+    process's caches; returns the regressor to fit with (None: ``fit_dataset`` loads it from ``cfg``)."""
     from everybody import regressor as reg
     from everybody.body.anny import load_anny
     from everybody.render import hard, soft
 
-    net = regressor if regressor is not None else reg.load_default(device=device)
-    body = load_anny(topology=cfg.loss_topology, device=device)
-    body.full()
     soft.kernel_unavailable(torch.device(device))
     hard.kernel_unavailable(torch.device(device))
+    if cfg.body_model != "anny":
+        return regressor
+    net = regressor if regressor is not None or cfg.checkpoint else reg.load_default(device=device)
+    body = load_anny(topology=cfg.loss_topology, device=device)
+    body.full()
     return net
