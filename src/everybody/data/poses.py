@@ -323,19 +323,18 @@ class PoseSampler:
         cur = _Cursor(u)
         fam = self.family_of(cur.take())
         base = self._common(cur)
-        fams = [
-            self._standing(cur),
-            self._walking(cur),
-            self._sitting(cur),
-            self._arms_raised(cur),
-            self._bending(cur),
-        ]
+        fams = self._families(cur)
         if safe:
             params = self._safe(cur, base)
             fam = torch.full_like(fam, -1)
         else:
             params = merge_families(base, fams, fam)
         return self._to_pose(params), fam
+
+    def _families(self, cur: _Cursor) -> list[dict[str, Tensor]]:
+        """Each family's angles, in ``FAMILIES`` order (drawn in that order from ``cur``)."""
+        return [self._standing(cur), self._walking(cur), self._sitting(cur), self._arms_raised(cur),
+                self._bending(cur)]  # fmt: skip
 
     def _common(self, c: _Cursor) -> dict[str, Tensor]:
         p: dict[str, Tensor] = {

@@ -107,7 +107,6 @@ from everybody.data.poses import (
     _Cursor,
     _dir_elev_plane,
     _dir_flex_abd,
-    merge_families,
 )
 
 __all__ = [
@@ -289,35 +288,13 @@ class WidePoseSampler(PoseSampler):
     def from_uniforms(self, u: Tensor, safe: bool = False) -> tuple[Tensor, Tensor]:
         """(B, NUM_WIDE_POSE_UNIFORMS) uniforms -> (pose (B, 22, 3) upright facing the camera,
         family (B,) index into ``WIDE_FAMILIES``; -1 for ``safe=True``, the fallback)."""
-        if u.ndim != 2 or u.shape[1] != self.num_uniforms:
-            raise ValueError(f"u: expected (B, {self.num_uniforms}) uniforms, got {tuple(u.shape)}")
-        u = u.to(self.dtype)
-        cur = _Cursor(u)
-        fam = self.family_of(cur.take())
-        base = self._common(cur)
-        fams = [
-            self._standing(cur),
-            self._walking(cur),
-            self._sitting(cur),
-            self._arms_raised(cur),
-            self._bending(cur),
-            self._running(cur),
-            self._kicking(cur),
-            self._lunge(cur),
-            self._throwing(cur),
-            self._dance(cur),
-            self._sitting_ground(cur),
-            self._crouching(cur),
-            self._kneeling(cur),
-            self._arms_overhead(cur),
-            self._arms_crossed(cur),
-        ]
-        if safe:
-            params = self._safe(cur, base)
-            fam = torch.full_like(fam, -1)
-        else:
-            params = merge_families(base, fams, fam)
-        return self._to_pose(params), fam
+        return super().from_uniforms(u, safe)
+
+    def _families(self, cur: _Cursor) -> list[dict[str, Tensor]]:
+        """Today's five families, then the wide ones, in ``WIDE_FAMILIES`` order."""
+        return [*super()._families(cur), self._running(cur), self._kicking(cur), self._lunge(cur),
+                self._throwing(cur), self._dance(cur), self._sitting_ground(cur), self._crouching(cur),
+                self._kneeling(cur), self._arms_overhead(cur), self._arms_crossed(cur)]  # fmt: skip
 
     def _common(self, c: _Cursor) -> dict[str, Tensor]:
         p: dict[str, Tensor] = {
