@@ -31,20 +31,10 @@ FOCAL = 5000.0
 
 def _spin_state(seed: int = 0) -> dict[str, torch.Tensor]:
     """SpinHMR weights with random values; IEF starts upright in the camera (root = pi about X)."""
+    from test_spin_hmr import random_spin_weights
+
     torch.manual_seed(seed)
-    sd = SpinHMR().state_dict()
-    gen = torch.Generator().manual_seed(seed + 1)
-    for key, value in sd.items():
-        if not value.is_floating_point() or key.startswith("init_"):
-            continue
-        if key.endswith("running_var"):
-            sd[key] = 0.5 + torch.rand(value.shape, generator=gen)
-        elif key.endswith(("running_mean", "bias")):
-            sd[key] = 0.01 * torch.randn(value.shape, generator=gen)
-        elif ".bn" in key or key.startswith("bn1") or "downsample.1" in key:
-            sd[key] = 0.5 + 0.5 * torch.rand(value.shape, generator=gen)
-        else:
-            sd[key] = value.std() * torch.randn(value.shape, generator=gen)
+    sd = random_spin_weights(SpinHMR().state_dict(), torch.Generator().manual_seed(seed + 1), bias_std=0.01)
     pose = sd["init_pose"].view(24, 6).clone()
     pose[0] = torch.tensor([1.0, 0.0, 0.0, -1.0, 0.0, 0.0])  # first two columns of diag(1, -1, -1)
     sd["init_pose"] = pose.view(1, 144)

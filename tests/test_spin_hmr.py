@@ -23,6 +23,23 @@ def spin_6d(rotmat: np.ndarray) -> np.ndarray:
     return rotmat[..., :, :2].reshape(*rotmat.shape[:-2], 6)
 
 
+
+def random_spin_weights(sd: dict, gen: torch.Generator, bias_std: float = 0.05) -> dict:
+    """Random values for a SpinHMR state dict (batch-norm statistics near 1, small biases, weights at
+    their initial scale), in place; the ``init_`` mean parameters are kept."""
+    for key, value in sd.items():
+        if not value.is_floating_point() or key.startswith("init_"):
+            continue
+        if key.endswith("running_var"):
+            sd[key] = 0.5 + torch.rand(value.shape, generator=gen)
+        elif key.endswith(("running_mean", "bias")):
+            sd[key] = bias_std * torch.randn(value.shape, generator=gen)
+        elif ".bn" in key or key.startswith("bn1") or "downsample.1" in key:
+            sd[key] = 0.5 + 0.5 * torch.rand(value.shape, generator=gen)
+        else:
+            sd[key] = value.std() * torch.randn(value.shape, generator=gen)
+    return sd
+
 @pytest.fixture(scope="module")
 def files(tmp_path_factory: pytest.TempPathFactory) -> dict:
     root = tmp_path_factory.mktemp("spin")
@@ -36,19 +53,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict:
     np.savez(root / "smpl_mean_params.npz", **mean)
 
     torch.manual_seed(0)
-    sd = SpinHMR(root / "smpl_mean_params.npz").state_dict()
-    gen = torch.Generator().manual_seed(1)
-    for key, value in sd.items():
-        if not value.is_floating_point() or key.startswith("init_"):
-            continue
-        if key.endswith("running_var"):
-            sd[key] = 0.5 + torch.rand(value.shape, generator=gen)
-        elif key.endswith(("running_mean", "bias")):
-            sd[key] = 0.05 * torch.randn(value.shape, generator=gen)
-        elif ".bn" in key or key.startswith("bn1") or "downsample.1" in key:
-            sd[key] = 0.5 + 0.5 * torch.rand(value.shape, generator=gen)
-        else:
-            sd[key] = value.std() * torch.randn(value.shape, generator=gen)
+    sd = random_spin_weights(SpinHMR(root / "smpl_mean_params.npz").state_dict(), torch.Generator().manual_seed(1))
     torch.save({"model": sd, "optimizer": {}, "epoch": 3}, root / "model_checkpoint.pt")
     return {"root": root, "mean": mean, "mean_rot": mean_rot, "sd": sd, "ckpt": root / "model_checkpoint.pt"}
 

@@ -203,6 +203,25 @@ def _mirror(rv: Tensor) -> Tensor:
     return rv * rv.new_tensor([1.0, -1.0, -1.0])
 
 
+def dominant_bones(raw: torch.nn.Module) -> Tensor:
+    """(N,) long: the bone of each vertex's largest skinning weight (an ``anny.Anny`` module)."""
+    w = raw.vertex_bone_weights.detach()
+    idx = raw.vertex_bone_indices.detach().long()
+    return idx.gather(1, w.argmax(1, keepdim=True))[:, 0]
+
+
+def dominant_bone_names(raw: torch.nn.Module) -> list[str]:
+    """The name of each vertex's dominant bone (``dominant_bones``)."""
+    labels = list(raw.bone_labels)
+    return [labels[i] for i in dominant_bones(raw).tolist()]
+
+
+def side_vertices(names: list[str], side: str, keys: tuple[str, ...], stride: int) -> Tensor:
+    """Every ``stride``-th vertex whose dominant bone is on ``side`` ("L"/"R") and names one of ``keys``."""
+    sel = [i for i, nm in enumerate(names) if nm.endswith("." + side) and any(k in nm for k in keys)]
+    return torch.tensor(sel[::stride], dtype=torch.long)
+
+
 def merge_families(base: dict[str, Tensor], families: list[dict[str, Tensor]], fam: Tensor) -> dict[str, Tensor]:
     """Per-item angles: each item takes, for every key, the value of its own family's dict
     (``families[fam[b]]``) where that family sets the key, else the shared ``base`` value."""
@@ -279,16 +298,10 @@ class PoseSampler:
 
     def _intersection_sets(self) -> None:
         m = self.model
-        raw = m.raw
-        labels = list(raw.bone_labels)
-        w = raw.vertex_bone_weights.detach()
-        idx = raw.vertex_bone_indices.detach().long()
-        dominant = idx.gather(1, w.argmax(1, keepdim=True))[:, 0]
-        names = [labels[i] for i in dominant.tolist()]
+        names = dominant_bone_names(m.raw)
 
         def query(side: str, keys: tuple[str, ...], stride: int) -> Tensor:
-            sel = [i for i, nm in enumerate(names) if nm.endswith("." + side) and any(k in nm for k in keys)]
-            return torch.tensor(sel[::stride], dtype=torch.long)
+            return side_vertices(names, side, keys, stride)
 
         arm_keys = ("lowerarm", "wrist", "finger", "metacarpal")
         leg_keys = ("lowerleg", "foot", "toe")

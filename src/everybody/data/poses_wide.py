@@ -107,6 +107,9 @@ from everybody.data.poses import (
     _Cursor,
     _dir_elev_plane,
     _dir_flex_abd,
+    dominant_bone_names,
+    dominant_bones,
+    side_vertices,
 )
 
 __all__ = [
@@ -173,16 +176,10 @@ class WidePoseSampler(PoseSampler):
     # -- self-intersection sets ----------------------------------------------------------------
     def _intersection_sets(self) -> None:
         m = self.model
-        raw = m.raw
-        labels = list(raw.bone_labels)
-        w = raw.vertex_bone_weights.detach()
-        idx = raw.vertex_bone_indices.detach().long()
-        dominant = idx.gather(1, w.argmax(1, keepdim=True))[:, 0]
-        names = [labels[i] for i in dominant.tolist()]
+        names = dominant_bone_names(m.raw)
 
         def query(side: str, keys: tuple[str, ...], stride: int) -> Tensor:
-            sel = [i for i, nm in enumerate(names) if nm.endswith("." + side) and any(k in nm for k in keys)]
-            return torch.tensor(sel[::stride], dtype=torch.long)
+            return side_vertices(names, side, keys, stride)
 
         arm_keys = ("lowerarm", "wrist", "finger", "metacarpal")
         leg_keys = ("lowerleg", "foot", "toe")
@@ -208,9 +205,7 @@ class WidePoseSampler(PoseSampler):
         bool table of the "hard" class pairs (module docstring)."""
         raw = self.model.raw
         labels = list(raw.bone_labels)
-        w = raw.vertex_bone_weights.detach()
-        idx = raw.vertex_bone_indices.detach().long()
-        dominant = idx.gather(1, w.argmax(1, keepdim=True))[:, 0]
+        dominant = dominant_bones(raw)
 
         def cls(nm: str) -> int:
             side = 1 if nm.endswith(".R") else 0

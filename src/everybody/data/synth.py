@@ -125,6 +125,7 @@ from everybody.data.poses import (
     NUM_VIEW_UNIFORMS,
     PoseConfig,
     PoseSampler,
+    dominant_bone_names,
     sample_poses,
     sample_view,
 )
@@ -644,28 +645,41 @@ def _place(vertices: Tensor, f: Tensor, size: int, margin: Tensor, fill: Tensor,
     tz = f * ext / target + (-sub[..., 2].amin(1)).clamp_min(0)
     t = torch.stack([torch.zeros_like(tz), torch.zeros_like(tz), tz], -1)
 
-    def box(v: Tensor) -> tuple[Tensor, Tensor]:
-        P = v + t[:, None]
-        uv = f[:, None, None] * P[..., :2] / P[..., 2:].clamp_min(1e-3) + c
-        return uv.amin(1), uv.amax(1)
-
     for _ in range(4):
-        lo, hi = box(sub)
+        lo, hi = _image_box(sub, t, f, c)
         wh = hi - lo
         t[:, 2] = t[:, 2] * wh.amax(-1) / target
-        lo, hi = box(sub)
+        lo, hi = _image_box(sub, t, f, c)
         wh = hi - lo
         slack = ((size - margin[:, None] * wh) / 2).clamp_min(0)
         t[:, :2] = t[:, :2] + (c + offset * slack - (lo + hi) / 2) * t[:, 2:3] / f[:, None]
-    for _ in range(20):  # safety on the full mesh: the grown box must lie inside the image
-        lo, hi = box(vertices)
+    # safety on the full mesh: the grown box must lie inside the image
+    return _move_inside(vertices, t, f, size, margin, torch.zeros_like(tz), growth=1.02, rounds=20)
+
+
+def _image_box(v: Tensor, t: Tensor, f: Tensor, c: float) -> tuple[Tensor, Tensor]:
+    """Pixel box (lo, hi) (B, 2) of vertices (B, N, 3) moved by t (B, 3), focal f (B,), centre c."""
+    P = v + t[:, None]
+    uv = f[:, None, None] * P[..., :2] / P[..., 2:].clamp_min(1e-3) + c
+    return uv.amin(1), uv.amax(1)
+
+
+def _move_inside(
+    vertices: Tensor, t: Tensor, f: Tensor, size: int, margin: Tensor, zref: Tensor, growth: float, rounds: int
+) -> Tensor:
+    """Move the bodies whose grown box (``margin`` x the vertices' box) leaves the image away from
+    the camera (their distance zref + t_z times ``growth`` per round) and towards the image centre,
+    for up to ``rounds`` rounds; zref (B,): the depth of the reference point that t_z offsets."""
+    c = size / 2.0
+    for _ in range(rounds):
+        lo, hi = _image_box(vertices, t, f, c)
         centre, half = (lo + hi) / 2, margin[:, None] * (hi - lo) / 2
         out = ((centre - half < -0.5) | (centre + half > size + 0.5)).any(-1)
         if not bool(out.any()):
             break
-        t[:, 2] = torch.where(out, t[:, 2] * 1.02, t[:, 2])
+        t[:, 2] = torch.where(out, (t[:, 2] + zref) * growth - zref, t[:, 2])
         shift = (c - centre) * 0.1 * out[:, None]
-        t[:, :2] = t[:, :2] + shift * t[:, 2:3] / f[:, None]
+        t[:, :2] = t[:, :2] + shift * (t[:, 2:3] + zref[:, None]) / f[:, None]
     return t
 
 
@@ -689,29 +703,16 @@ def _place_wide(
     tz = torch.maximum(f * ext / target - zbar, floor)
     t = torch.stack([torch.zeros_like(tz), torch.zeros_like(tz), tz], -1)
 
-    def box(v: Tensor) -> tuple[Tensor, Tensor]:
-        P = v + t[:, None]
-        uv = f[:, None, None] * P[..., :2] / P[..., 2:].clamp_min(1e-3) + c
-        return uv.amin(1), uv.amax(1)
-
     for _ in range(8):
-        lo, hi = box(sub)
+        lo, hi = _image_box(sub, t, f, c)
         ratio = ((hi - lo).amax(-1) / target).clamp(0.5, 2.0)
         t[:, 2] = torch.maximum((t[:, 2] + zbar) * ratio - zbar, floor)
-        lo, hi = box(sub)
+        lo, hi = _image_box(sub, t, f, c)
         wh = hi - lo
         slack = ((size - margin[:, None] * wh) / 2).clamp_min(0)
         t[:, :2] = t[:, :2] + (c + offset * slack - (lo + hi) / 2) * (t[:, 2:3] + zbar[:, None]) / f[:, None]
-    for _ in range(40):  # safety on all the framed vertices: the grown box must lie inside the image
-        lo, hi = box(vertices)
-        centre, half = (lo + hi) / 2, margin[:, None] * (hi - lo) / 2
-        out = ((centre - half < -0.5) | (centre + half > size + 0.5)).any(-1)
-        if not bool(out.any()):
-            break
-        t[:, 2] = torch.where(out, (t[:, 2] + zbar) * 1.03 - zbar, t[:, 2])
-        shift = (c - centre) * 0.1 * out[:, None]
-        t[:, :2] = t[:, :2] + shift * (t[:, 2:3] + zbar[:, None]) / f[:, None]
-    return t
+    # safety on all the framed vertices: the grown box must lie inside the image
+    return _move_inside(vertices, t, f, size, margin, zbar, growth=1.03, rounds=40)
 
 
 def _mask_noise(labels: Tensor, u: Tensor, radius: int, prob: float) -> Tensor:
@@ -771,12 +772,7 @@ def _framing_sets(model: torch.nn.Module) -> tuple[Tensor, int]:
     toes (the frame ends near the knees); "waist" the head part plus spine01..spine03,
     clavicles, shoulders and upper arms (the frame ends near the waist; hands may fall outside).
     """
-    raw = model.raw
-    labels = list(raw.bone_labels)
-    w = raw.vertex_bone_weights.detach()
-    idx = raw.vertex_bone_indices.detach().long()
-    dominant = idx.gather(1, w.argmax(1, keepdim=True))[:, 0]
-    names = [labels[i] for i in dominant.tolist()]
+    names = dominant_bone_names(model.raw)
     parts = model.vertex_parts
     lower = torch.tensor([any(k in nm for k in ("lowerleg", "foot", "toe")) for nm in names])
     upper = torch.tensor(
