@@ -43,9 +43,9 @@ def _child(args: argparse.Namespace) -> dict:
     from dataclasses import replace
 
     from everybody.data import read_fits
+    from everybody.fit.config import FitConfig
     from everybody.fit.label_ray import RayConfig
     from everybody.fit.labels import label_pool
-    from everybody.fit.run import FitConfig
 
     cfg = FitConfig(schedule=args.schedule)
     if args.iters:
@@ -110,7 +110,7 @@ def main() -> None:
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_label_ray_"))
     work.mkdir(parents=True, exist_ok=True)
     try:
-        from everybody.data.synth import SynthConfig, generate
+        from everybody.synth import SynthConfig, generate
         from everybody.threads import available_cpus
 
         pool = work / "pool"

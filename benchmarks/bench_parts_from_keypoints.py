@@ -75,7 +75,7 @@ def main() -> None:
     else:
         from dataclasses import replace
 
-        from everybody.data.synth import SynthConfig, generate
+        from everybody.synth import SynthConfig, generate
 
         cfg = replace(SynthConfig(), image_size=args.size, clean=not args.noisy)
         with tempfile.TemporaryDirectory() as tmp:

@@ -116,7 +116,7 @@ def main() -> None:
 
     from everybody.benchmark import dataset_dir
     from everybody.evaluate import evaluate
-    from everybody.fit.run import FitConfig, fit_dataset
+    from everybody.fit import FitConfig, fit_dataset
     from everybody.photos import detect_photos
 
     gt_dir = dataset_dir(args.split, args.n, args.seed)

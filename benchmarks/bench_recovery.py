@@ -35,7 +35,7 @@ def _percentiles(values: list[float]) -> dict[str, float]:
 
 def _run(data: Path, out: Path, cfg, batch: int) -> tuple[dict, dict, float]:
     from everybody.evaluate import evaluate
-    from everybody.fit.run import fit_dataset
+    from everybody.fit import fit_dataset
 
     t = time.perf_counter()
     summary = fit_dataset(data, out, cfg, batch_size=batch, progress=False)
@@ -61,7 +61,7 @@ def main() -> None:
     if args.seed in (1, 2):
         print("note: seeds 1 and 2 are the test seeds; tune on validation seeds only")
     from everybody.benchmark import dataset_dir
-    from everybody.fit.run import FitConfig
+    from everybody.fit.config import FitConfig
 
     kw = {"poses": args.poses} if args.poses != "standard" else {}
     data = dataset_dir(args.split, args.n, args.seed, **kw)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -30,10 +29,11 @@ def main() -> None:
 
     import everybody as eb
     from everybody import regressor
-    from everybody.data.random_bodies import write_random_bodies
     from everybody.regressor.model import Regressor
+    from everybody.regressor.train_data import augment_batch, load_train_data
+    from everybody.regressor.train_losses import compute_losses
+    from everybody.synth.random_bodies import write_random_bodies
 
-    train_mod = sys.modules["everybody.regressor.train"]  # the module (``regressor.train`` is the function)
     body = eb.body.load("anny", topology="notoes_collapse10pc")
     B = args.batch
     res: dict[str, object] = {"machine": platform.processor() or platform.machine(), "threads": args.threads, "batch": B}
@@ -63,15 +63,15 @@ def main() -> None:
         root = Path(tmp) / "bench"
         write_random_bodies(root, body, 2 * B, 256, focal=400.0, pose_std=0.15, transl_std=0.2, seed=0)
         cfg = regressor.TrainConfig(data=(str(root),), out=str(Path(tmp) / "x.pt"), batch_size=B, progress=False)
-        data = train_mod.load_train_data(cfg.data, reg.config, body)
+        data = load_train_data(cfg.data, reg.config, body)
         reg.train()
         opt = torch.optim.Adam(reg.parameters(), lr=1e-4)
         times = []
         for step in range(args.steps + 1):
             t = time.perf_counter()
             idx = torch.randperm(len(data), generator=torch.Generator().manual_seed(step))[:B]
-            batch = train_mod._augment(data, idx, cfg, reg.config, torch.Generator().manual_seed(step))
-            loss, _ = train_mod.compute_losses(reg, body, data, idx, batch, cfg, torch.device("cpu"))
+            batch = augment_batch(data, idx, cfg, reg.config, torch.Generator().manual_seed(step))
+            loss, _ = compute_losses(reg, body, data, idx, batch, cfg, torch.device("cpu"))
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -32,6 +32,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from _timing import best_of  # noqa: E402
 from everybody import render  # noqa: E402
+from everybody.camera import project
 
 
 def _scene(model, batch: int, size: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -44,7 +45,7 @@ def _scene(model, batch: int, size: int, seed: int = 0) -> tuple[torch.Tensor, t
     v[..., 2] += 3.0
     f = 0.85 * size * 3.0 / 1.8
     K = torch.tensor([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]])
-    return render.project_perspective(v, K)
+    return project(v, K)
 
 
 def _time(fn, repeats: int, warmup: int = 1) -> float:
@@ -192,10 +193,10 @@ def main() -> None:
     soft_ms = bench_soft(coarse, 16, 256, args.repeats)["ms_per_call"]
     res["soft_coarse_256px_B16_ms_same_run"] = soft_ms
     res["ratio_soft_coarse_256px_B16_over_body_coarse_B16"] = round(soft_ms / body_ms, 2)
-    # the blur the fitting uses (FitConfig().render.sigma): fewer face-pixel pairs
-    from everybody.fit.objective import RenderSettings
+    # the blur the fitting uses (FitConfig().render.soft.sigma): fewer face-pixel pairs
+    from everybody.fit.config import FitConfig
 
-    fit_sigma = RenderSettings().sigma
+    fit_sigma = FitConfig().render.soft.sigma
     fit_ms = bench_soft(coarse, 16, 256, args.repeats, render.SoftRenderConfig(sigma=fit_sigma))["ms_per_call"]
     res[f"soft_coarse_256px_B16_sigma{fit_sigma}_ms_same_run"] = fit_ms
     res[f"ratio_at_fit_sigma{fit_sigma}_over_body_coarse_B16"] = round(fit_ms / body_ms, 2)

@@ -44,9 +44,10 @@ def main() -> None:
     from everybody import losses, render
     from everybody import regressor as reg
     from everybody.body.anny import ANNY_BODY_JOINTS, PHENOTYPES
+    from everybody.camera import project
     from everybody.data import Dataset, load_batch
-    from everybody.fit.run import FitConfig, build_targets
-    from everybody.regressor.train import _parse_params
+    from everybody.data.records import parse_params
+    from everybody.fit import FitConfig, build_targets
 
     if args.data is None:
         from everybody.benchmark import dataset_dir
@@ -56,7 +57,7 @@ def main() -> None:
     ds = Dataset(args.data)
     idx = list(range(min(args.n, len(ds))))
     targets = build_targets(load_batch(ds, idx), reg.load_default(), cfg.mask_crop, "cpu")
-    rows_gt = [_parse_params(ds.load_gt(i)["params"], PHENOTYPES, len(ANNY_BODY_JOINTS), str(ds.gt_path(i))) for i in idx]
+    rows_gt = [parse_params(ds.load_gt(i)["params"], PHENOTYPES, len(ANNY_BODY_JOINTS), str(ds.gt_path(i))) for i in idx]
     pose, shape, transl = (torch.from_numpy(np.stack(x)) for x in zip(*rows_gt, strict=True))
     coarse = eb.body.load("anny", topology=cfg.loss_topology)
     full = coarse.full()
@@ -66,7 +67,7 @@ def main() -> None:
     area: dict[str, float] = {}  # at the true bodies: hard silhouette area of the coarse mesh / the full one
 
     def hard_fg(verts: torch.Tensor, model) -> torch.Tensor:
-        pix, depth = render.project_perspective(verts, targets.K_crop)
+        pix, depth = project(verts, targets.K_crop)
         return (render.hard_part_labels(pix, depth, model.faces, model.face_parts, size) > 0).float()
 
     with torch.no_grad():
@@ -76,15 +77,15 @@ def main() -> None:
             out = coarse(pose, s, transl)
             for name, (sigma, merge, offsets) in SETTINGS.items():
                 verts = coarse.render_vertices(out.vertices) if offsets else out.vertices
-                pix, depth = render.project_perspective(verts, targets.K_crop)
-                rc = render.SoftRenderConfig(sigma=sigma, gamma=cfg.render.gamma, merge_internal_edges=merge)
+                pix, depth = project(verts, targets.K_crop)
+                rc = render.SoftRenderConfig(sigma=sigma, gamma=cfg.render.soft.gamma, merge_internal_edges=merge)
                 soft = render.soft_part_masks(pix, depth, coarse.faces, coarse.face_parts, size, config=rc)
                 rows[name][str(dw)] = float(losses.shape_loss(soft, targets.masks, targets.present).mean())
                 if dw == 0.0:
                     inner = -torch.nn.functional.max_pool2d(-hard_fg(verts, coarse)[:, None], 3, 1, 1)[:, 0]
                     interior[name] = float(soft.sum(1)[inner > 0].mean())
             fo = full(pose, s, transl)
-            pix, depth = render.project_perspective(fo.vertices, targets.K_crop)
+            pix, depth = project(fo.vertices, targets.K_crop)
             lab = render.hard_part_labels(pix, depth, full.faces, full.face_parts, size).long()
             hard = torch.stack([(lab == p + 1) for p in range(6)], 1).float()
             rows["hard-full-mesh"][str(dw)] = float(losses.shape_loss(hard, targets.masks, targets.present).mean())

@@ -55,6 +55,7 @@ def _ssp3d(root: Path, smpl_path: Path, n: int) -> None:
     """n SSP-3D-layout items rendered from the SMPL body: keypoints projected, silhouettes z-buffered."""
     from everybody import render
     from everybody.body.smpl import load_smpl
+    from everybody.camera import project
 
     model = load_smpl(smpl_path)
     rng = np.random.default_rng(0)
@@ -67,7 +68,7 @@ def _ssp3d(root: Path, smpl_path: Path, n: int) -> None:
     K = torch.tensor([[FOCAL, 0, SIZE / 2], [0, FOCAL, SIZE / 2], [0, 0, 1]])[None]
     with torch.no_grad():
         out = model(torch.from_numpy(poses).view(n, 24, 3), torch.from_numpy(shapes), torch.from_numpy(trans))
-        pix, depth = render.project_perspective(out.vertices, K.expand(n, 3, 3))
+        pix, depth = project(out.vertices, K.expand(n, 3, 3))
         lab = render.hard_part_labels(pix, depth, model.faces, model.face_parts, (SIZE, SIZE))
         j = out.joints
         kp = j[..., :2] / j[..., 2:] * FOCAL + SIZE / 2
@@ -94,8 +95,8 @@ def main() -> None:
 
     from everybody.convert import ConvertConfig, convert
     from everybody.data import Dataset, load_batch
+    from everybody.fit import FitConfig, build_targets, fit_batch
     from everybody.fit.objective import Objective
-    from everybody.fit.run import FitConfig, build_targets, fit_batch
     from everybody.fit.setup import load_fit_models
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_smpl_"))

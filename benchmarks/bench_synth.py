@@ -17,6 +17,9 @@ import time
 
 import torch
 
+import everybody as eb
+from everybody.synth import SynthConfig, generate
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -28,9 +31,6 @@ def main() -> None:
     ap.add_argument("--no-images", action="store_true", help="skip the RGB images")
     ap.add_argument("--threads", type=int, default=1, help="SynthConfig.num_threads (0: torch's default)")
     args = ap.parse_args()
-
-    import everybody as eb
-    from everybody.data.synth import SynthConfig, generate
 
     t0 = time.perf_counter()
     eb.body.load("anny")

@@ -22,6 +22,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image, ImageDraw
+
+from everybody.data import Dataset
+from everybody.synth import SynthConfig, generate
+from everybody.synth.poses import FAMILIES
+from everybody.synth.poses_wide import WIDE_FAMILIES
 
 # COCO-17 bones (index pairs) and a colour per body side
 BONES: tuple[tuple[int, int], ...] = (
@@ -41,8 +47,6 @@ def _colour(k: int) -> tuple[int, int, int]:
 
 def draw_tile(image: np.ndarray, kp: np.ndarray, caption: str, scale: int = 1) -> Any:
     """One tile: image (H, W, 3) uint8, keypoints (17, 3) pixels + visibility, a caption line."""
-    from PIL import Image, ImageDraw
-
     im = Image.fromarray(image).convert("RGB")
     if scale != 1:
         im = im.resize((im.width * scale, im.height * scale), Image.NEAREST)
@@ -72,10 +76,6 @@ def contact_sheet(
     """Tile the items of dataset ``data`` (images + keypoints) into ``out`` (PNG); returns the
     shown items' family counts. ``per_family`` > 0: the first ``per_family`` items of each pose
     family, grouped by family (in the sampler's family order), instead of the first ``limit``."""
-    from PIL import Image
-
-    from everybody.data import Dataset
-
     ds = Dataset(data)
     n = len(ds) if limit is None or per_family > 0 else min(limit, len(ds))
     rows: list[tuple[str, int, str]] = []  # (family, index, caption)
@@ -92,9 +92,6 @@ def contact_sheet(
                 )
         rows.append((fam, i, cap))
     if per_family > 0:
-        from everybody.data.poses import FAMILIES
-        from everybody.data.poses_wide import WIDE_FAMILIES
-
         order: dict[str, int] = {}
         for f in (*WIDE_FAMILIES, *FAMILIES, "fallback", ""):
             order.setdefault(f, len(order))
@@ -137,8 +134,6 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=None, help="an existing dataset to show instead")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
-
-    from everybody.data.synth import SynthConfig, generate
 
     if args.data is not None:
         fams = contact_sheet(args.data, args.out, args.cols, args.n, args.per_family)

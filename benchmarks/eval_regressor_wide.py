@@ -70,7 +70,7 @@ def _snapshot(label: str, path: Path, snap_dir: Path) -> tuple[str, Path, int | 
     step = ckpt.get("step")
     if "optimizer" not in ckpt:
         return label, path, step
-    from everybody.regressor.train import export_checkpoint
+    from everybody.regressor.train_loop import export_checkpoint
 
     snap = snap_dir / f"{label}-{step}.pt"
     if not snap.is_file():

@@ -177,7 +177,7 @@ def main() -> None:
     from typer.testing import CliRunner
 
     from everybody.cli import app
-    from everybody.data.synth import SynthConfig, generate
+    from everybody.synth import SynthConfig, generate
 
     work = args.work or Path(tempfile.mkdtemp(prefix="fuzz_cli_"))
     base = work / "base"

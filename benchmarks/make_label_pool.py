@@ -46,7 +46,7 @@ def _link(src: Path, dst: Path) -> None:
 def make_pool(out: Path, n: int, obese_fraction: float, size: int, batch: int) -> dict:
     """Generate both splits and write ``out/pool`` and ``out/pool_gt`` (resumable); returns the make-up."""
     from everybody.data import Dataset, DatasetWriter
-    from everybody.data.synth import SynthConfig, generate
+    from everybody.synth import SynthConfig, generate
 
     counts = {"obese": round(n * obese_fraction), "standard": n - round(n * obese_fraction)}
     cfg = SynthConfig(image_size=size, batch_size=batch)
@@ -88,9 +88,9 @@ def label_and_score(out: Path, workers: int | None, batch: int, schedule: str, i
     from dataclasses import replace
 
     from everybody.evaluate import evaluate
+    from everybody.fit.config import FitConfig
     from everybody.fit.label_ray import RayConfig
     from everybody.fit.labels import label_pool
-    from everybody.fit.run import FitConfig
 
     cfg = FitConfig(schedule=schedule)
     if iters:

@@ -29,7 +29,8 @@
 #   benchmarks/retrain_wide.sh stop     # stop after the next checkpoint (touches $STOP_FILE)
 #   benchmarks/retrain_wide.sh run      # the same as start, in the foreground
 #   benchmarks/retrain_wide.sh data     # only the two training splits (synth resumes partial ones)
-# Environment: SESSION_S (default 14400 s = 4 h; 0 = no limit), DATA (default /work/data).
+# Environment: SESSION_S (default 14400 s = 4 h; 0 = no limit), DATA (default /work/data), MAX_STEPS
+# (default 10000; session 7 resumed the step-2250 checkpoint with MAX_STEPS=7000 to finish in one session).
 # Progress is also in the checkpoint's history (one record per 20 steps): `status` prints the last.
 # Then: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/eval_regressor_wide.py --checkpoint wide=$DATA/wide.pt \
 #         --out 'benchmarks/results/regressor-wide-{step}.json'   (validation seeds only)
@@ -44,6 +45,7 @@ PIDFILE="$DATA/retrain_wide.pid"          # the driver (session) process
 TRAIN_PIDFILE="$DATA/retrain_wide.train.pid"
 STOP_FILE="$DATA/wide.stop"
 SESSION_S="${SESSION_S:-14400}"
+MAX_STEPS="${MAX_STEPS:-10000}"       # total steps; a resume may shorten it (the cosine then ends there)
 TRAIN_N="${TRAIN_N:-8000}"             # items per training split (only for testing this script)
 export ANNY_CACHE_DIR="${ANNY_CACHE_DIR:-$HOME/.cache/anny}"
 export EVERYBODY_CACHE="${EVERYBODY_CACHE:-$HOME/.cache/everybody}"
@@ -51,7 +53,7 @@ export OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE MKL_NUM_THREADS=1 EVERYBODY_THR
 EB=("$REPO/.venv/bin/everybody" --threads 1)
 PY="$REPO/.venv/bin/python"
 TRAIN_ARGS=(train --data "$DATA/train,$DATA/train-wide" --out "$CKPT" --init default
-            --lr 3e-4 --epochs 40 --max-steps 10000 --seed 3)
+            --lr 3e-4 --epochs 40 --max-steps "$MAX_STEPS" --seed 3)
 
 ts() { date -u +%FT%TZ; }
 

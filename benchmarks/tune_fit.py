@@ -1,7 +1,8 @@
 """Fit settings on a validation split: one fit + eval per named override set; prints JSON.
 
 Each override set changes the default ``FitConfig``: ``p_lr``, ``q_lr``, ``p_iters``, ``q_iters``,
-``sigma`` (L_shape blur, px^2), ``r_<field>`` (a ``RenderSettings`` field), ``w_<term>`` (a ``LossWeights`` field) or any ``FitConfig`` field
+``sigma`` (L_shape blur, px^2), ``r_<field>`` (a ``SoftRenderConfig`` field of ``render.soft``, or a
+``RenderSettings`` field), ``w_<term>`` (a ``LossWeights`` field) or any ``FitConfig`` field
 (``method``, ``shape_loss``, ``schedule``, ``mask_crop``, ...). This is how the README's tuning
 table was made (validation seeds 201 obese / 202 standard, never the test seeds):
 
@@ -34,7 +35,9 @@ def override(cfg, key: str, value):
     if key == "q_iters":
         return replace(cfg, q_step=replace(cfg.q_step, iters=value))
     if key == "sigma":
-        return replace(cfg, render=replace(cfg.render, sigma=value))
+        key = "r_sigma"
+    if key.startswith("r_") and hasattr(cfg.render.soft, key[2:]):
+        return replace(cfg, render=replace(cfg.render, soft=replace(cfg.render.soft, **{key[2:]: value})))
     if key.startswith("r_"):
         return replace(cfg, render=replace(cfg.render, **{key[2:]: value}))
     if key.startswith("w_"):
@@ -54,7 +57,7 @@ def main() -> None:
 
     from everybody import regressor as reg
     from everybody.evaluate import evaluate
-    from everybody.fit.run import FitConfig, fit_dataset
+    from everybody.fit import FitConfig, fit_dataset
 
     net = reg.load(args.checkpoint) if args.checkpoint else reg.load_default()
     rows = {}

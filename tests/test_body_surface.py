@@ -8,6 +8,7 @@ import torch
 
 from everybody import render
 from everybody.body.surface import fit_normal_offsets, inflate, vertex_normals
+from everybody.camera import project
 
 
 def _icosphere(level: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -86,7 +87,7 @@ def test_anny_decimated_silhouettes_match_the_full_mesh(anny_coarse, anny_full):
         full = anny_full(pose, shape, transl).vertices
 
         def area(v: torch.Tensor, m) -> torch.Tensor:
-            pix, depth = render.project_perspective(v, K)
+            pix, depth = project(v, K)
             return (render.hard_part_labels(pix, depth, m.faces, m.face_parts, (512, 512)) > 0).flatten(1).sum(1).double()
 
         ref = area(full, anny_full)

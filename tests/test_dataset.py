@@ -29,6 +29,9 @@ from everybody.data import (
     read_gt,
     write_gt,
 )
+from everybody.data.annotations import parse_image_entries
+from everybody.data.layout import check_stem, resolve_fits_dir, stem_of
+from everybody.data.records import parse_params
 from everybody.io_utils import atomic_write_json, save_npz_atomic
 
 HYP = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -634,3 +637,77 @@ def test_npz_is_deterministic_and_pickle_free(tmp_path: Path) -> None:
         save_npz_atomic(tmp_path / "3.npz", {"o": np.array([{}], dtype=object)})
     assert not (tmp_path / "3.npz").exists() and not list(tmp_path.glob(".*tmp"))
     assert math.isfinite(float(np.load(tmp_path / "1.npz")["x"].sum()))
+
+
+# ----------------------------------------------------------------------------------------------
+# one rule each: stems, masks, fit directories, params
+# ----------------------------------------------------------------------------------------------
+
+
+def test_subfolder_stems_and_mode_1_masks(tmp_path: Path) -> None:
+    """``file_name`` "sub/x.png" has the stem "sub/x" (masks/sub/x.png, gt/sub/x.npz); a bilevel
+    (mode "1") mask PNG is a 0/255 silhouette."""
+    rec = _records(1)[0]
+    with DatasetWriter(tmp_path) as w:
+        w.add(**{**rec, "stem": "sub/x", "mask": None})
+    assert stem_of("sub/x.png") == "sub/x" and (tmp_path / "images" / "sub" / "x.png").is_file()
+    sil = np.zeros((12, 16), bool)
+    sil[3:9, 4:12] = True
+    (tmp_path / "masks" / "sub").mkdir(parents=True)
+    Image.fromarray(sil).save(tmp_path / "masks" / "sub" / "x.png")
+    assert Image.open(tmp_path / "masks" / "sub" / "x.png").mode == "1"
+    ds = Dataset(tmp_path)
+    assert ds.stems == ["sub/x"] and ds.has_mask.tolist() == [True] and ds.has_gt.tolist() == [True]
+    labels, kind = ds.load_mask(0)
+    assert kind == "silhouette"
+    np.testing.assert_array_equal(labels, sil.astype(np.uint8) * 255)
+    for bad in ("/abs.png", "a/../b.png", "a\\b.png", "a//b.png"):
+        with pytest.raises(DataError):
+            check_stem(bad, "f", "file_name")
+
+
+def test_image_entries_one_by_one_and_the_eval_view(tmp_path: Path) -> None:
+    """``parse_image_entries`` applies the reader's rule per entry: broken entries and every entry
+    of a duplicate stem or id are reported, the rest form a Dataset (``Dataset.from_images``)."""
+    _write_small(tmp_path)
+    obj = _annotations(tmp_path)
+    obj["images"].append({"id": 1, "file_name": "other.png", "width": 16, "height": 12})  # id of img_000
+    obj["images"].append({"id": 9, "file_name": "img_002.jpg", "width": 16, "height": 12})  # stem of img_002
+    obj["images"].append({"id": 10, "file_name": "bad.png", "width": 0, "height": 12})
+    entries, failures = parse_image_entries(obj, "annotations.json")
+    assert [e.stem for e in entries] == ["img_001"]
+    assert sorted(f["stem"] for f in failures) == ["bad.png", "img_000", "img_002", "img_002", "other"]
+    assert all("\n" not in f["reason"] and f["reason"].startswith("annotations.json: images[") for f in failures)
+    ds = Dataset.from_images(tmp_path, entries)
+    assert ds.stems == ["img_001"] and ds.has_mask.tolist() == [True] and not ds.has_K[0]
+    assert ds.load_mask(0)[1] == "silhouette" and ds.load_gt(0)["body_model"] == "anny-0.6.2/anny"
+    with pytest.raises(DataError, match="images: expected a list"):
+        parse_image_entries({"images": {}}, "annotations.json")
+
+
+def test_fit_directory_rule(tmp_path: Path) -> None:
+    """``FITS/fits`` if it is a directory, else ``FITS``; read_fits and FitWriter agree."""
+    assert resolve_fits_dir(tmp_path) == tmp_path
+    with FitWriter(tmp_path, "omr") as w:
+        w.write("a", **_gt(), seconds=1.0)
+    assert resolve_fits_dir(tmp_path) == tmp_path / "fits" == resolve_fits_dir(tmp_path / "fits")
+    assert read_fits(tmp_path).dir == read_fits(tmp_path / "fits").dir == tmp_path / "fits"
+    with pytest.raises(DataFileNotFound, match="fit summary not found"):
+        read_fits(tmp_path / "fits" / "missing")
+
+
+def test_parse_params() -> None:
+    """The Anny parameters of a record's ``params`` JSON (used by regressor training)."""
+    params = {"pose": [[0.1, 0.2, 0.3]] * 2, "shape": {"b": 0.25, "a": 0.5}, "transl": [0.0, 0.1, 3.0]}
+    pose, shape, transl = parse_params(params, ["a", "b"], 2, "gt/x.npz")
+    assert pose.dtype == shape.dtype == transl.dtype == np.float32 and pose.shape == (2, 3)
+    np.testing.assert_array_equal(shape, np.float32([0.5, 0.25]))
+    assert np.isnan(parse_params({k: v for k, v in params.items() if k != "transl"}, ["a"], 2, "f")[2]).all()
+    for bad, match in (
+        ({**params, "pose": [[0.0, 0.0, 0.0]]}, r"params\.pose: expected \(2, 3\)"),
+        ({**params, "shape": {"a": 0.5}}, r"params\.shape: missing \['b'\]"),
+        ({k: v for k, v in params.items() if k != "pose"}, r"params\.pose: missing"),
+        ({**params, "shape": {"a": float("nan"), "b": 0.0}}, "params: contains NaN"),
+    ):
+        with pytest.raises(DataError, match=match):
+            parse_params(bad, ["a", "b"], 2, "gt/x.npz")

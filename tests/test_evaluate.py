@@ -15,6 +15,8 @@ from PIL import Image
 
 from everybody import evaluate as E
 from everybody import metrics as M
+from everybody.data import DataFileNotFound, read_fits
+from everybody.data.layout import resolve_fits_dir
 
 HW = (96, 80)
 K = np.array([[220.0, 0.0, 40.0], [0.0, 220.0, 48.0], [0.0, 0.0, 1.0]])
@@ -27,11 +29,11 @@ def _has_render() -> bool:
         render = importlib.import_module("everybody.render")
     except ImportError:
         return False
-    return all(hasattr(render, f) for f in ("hard_part_labels", "project_perspective"))
+    return all(hasattr(render, f) for f in ("hard_part_labels",))
 
 
 HAS_RENDER = _has_render()
-needs_render = pytest.mark.skipif(not HAS_RENDER, reason="everybody.render (hard_part_labels, project_perspective) missing")
+needs_render = pytest.mark.skipif(not HAS_RENDER, reason="everybody.render (hard_part_labels) missing")
 
 
 @pytest.fixture(scope="module")
@@ -70,11 +72,12 @@ def _write_npz(path: Path, joints, vertices, rest, body_model: str, anthropometr
 
 
 def _render(bodies: dict, vertices: np.ndarray) -> np.ndarray:
-    from everybody.render import hard_part_labels, project_perspective
+    from everybody.camera import project
+    from everybody.render import hard_part_labels
 
     model = bodies["model"]
     v = torch.as_tensor(vertices, dtype=torch.float32)
-    pix, depth = project_perspective(v, torch.as_tensor(K, dtype=torch.float32).expand(v.shape[0], 3, 3))
+    pix, depth = project(v, torch.as_tensor(K, dtype=torch.float32).expand(v.shape[0], 3, 3))
     return hard_part_labels(pix, depth, model.faces, model.face_parts, HW).numpy().astype(np.uint8)
 
 
@@ -265,3 +268,70 @@ def test_silhouette_masks_give_fb_only(tmp_path: Path, bodies: dict) -> None:
     assert res["mean"]["fb_acc"] == pytest.approx(1.0) and res["mean"]["fb_f1"] == pytest.approx(1.0)
     assert res["mean"]["miou"] is None and res["pooled"]["part_f1"] is None
     assert math.isclose(res["pooled"]["fb_acc"], 1.0)
+
+
+# ----------------------------------------------------------------------------- one rule each (format layer)
+
+
+@needs_render
+def test_subfolder_stems_and_mode_1_masks_follow_the_dataset_reader(tmp_path: Path, bodies: dict) -> None:
+    """Stems keep subfolders ("sub/a.png" -> gt/sub/a.npz, masks/sub/a.png, fits/sub/a.npz) and a
+    bilevel (mode "1") mask PNG is read as a 0/255 silhouette: the rules of ``everybody.data``."""
+    ds = _dataset(tmp_path, bodies, masks=True)
+    ann = json.loads((ds / "annotations.json").read_text())
+    ann["images"][0]["file_name"] = "sub/a.png"
+    (ds / "annotations.json").write_text(json.dumps(ann))
+    for folder, ext in (("gt", ".npz"), ("masks", ".png")):
+        (ds / folder / "sub").mkdir()
+        (ds / folder / f"a{ext}").rename(ds / folder / "sub" / f"a{ext}")
+    p = ds / "masks" / "b.png"
+    Image.fromarray(np.asarray(Image.open(p)) > 0).save(p)  # bool array -> a mode "1" PNG
+    assert Image.open(p).mode == "1"
+    fd = _fits(tmp_path, bodies)
+    (fd / "fits" / "sub").mkdir()
+    (fd / "fits" / "a.npz").rename(fd / "fits" / "sub" / "a.npz")
+    summary = json.loads((fd / "fits" / "summary.json").read_text())
+    summary["items"][0]["stem"] = "sub/a"
+    (fd / "fits" / "summary.json").write_text(json.dumps(summary))
+
+    view, failures = E.eval_view(ds)
+    assert view.stems == ["sub/a", "b", "c"] and not failures
+    assert view.load_mask(1)[1] == "silhouette" and view.load_mask(0)[1] == "parts"
+    res = E.evaluate(fd, ds, progress=False)
+    assert res["failures"] == [] and res["n"] == 3
+    items = {it["stem"]: it for it in res["items"]}
+    assert set(items) == {"sub/a", "b", "c"}
+    assert items["sub/a"]["mpjpe"] == pytest.approx(0.0, abs=1e-3)
+    assert items["sub/a"]["miou"] == pytest.approx(1.0)
+    assert items["b"]["fb_acc"] == pytest.approx(1.0) and items["b"]["miou"] is None
+
+
+def test_images_entries_follow_the_reader_rule_one_by_one(tmp_path: Path, bodies: dict) -> None:
+    """An ``images`` entry that breaks the dataset reader's rule (here: no id, a duplicate stem)
+    is a failure of that item only; the others are scored."""
+    ds = _dataset(tmp_path, bodies, masks=False)
+    ann = json.loads((ds / "annotations.json").read_text())
+    del ann["images"][1]["id"]
+    ann["images"].append({"id": 7, "file_name": "c.jpg", "width": HW[1], "height": HW[0]})  # stem "c" again
+    (ds / "annotations.json").write_text(json.dumps(ann))
+    res = E.evaluate(_fits(tmp_path, bodies), ds, progress=False)
+    assert [it["stem"] for it in res["items"]] == ["a"]
+    reasons = {f["stem"]: f["reason"] for f in res["failures"]}
+    assert set(reasons) == {"b.png", "c"} and "images[1].id: missing" in reasons["b.png"]
+    assert res["n_gt"] == 4 and "stem 'c'" in reasons["c"]
+
+
+def test_fit_directory_rule_is_shared_with_read_fits(tmp_path: Path, bodies: dict) -> None:
+    """``FITS/fits`` if it exists, else ``FITS``: evaluate and read_fits resolve alike."""
+    ds = _dataset(tmp_path, bodies, masks=False)
+    fd = _fits(tmp_path, bodies)
+    assert resolve_fits_dir(fd) == resolve_fits_dir(fd / "fits") == fd / "fits"
+    assert read_fits(fd).dir == read_fits(fd / "fits").dir == fd / "fits"
+    bare = tmp_path / "bare"  # npz files without a summary: eval scores them and warns
+    bare.mkdir()
+    for s in STEMS:
+        (fd / "fits" / f"{s}.npz").rename(bare / f"{s}.npz")
+    res = E.evaluate(bare, ds, progress=False)
+    assert res["n"] == 3 and res["method"] is None and any("summary.json" in w for w in res["warnings"])
+    with pytest.raises(DataFileNotFound, match=str(bare / "summary.json")):
+        read_fits(bare)

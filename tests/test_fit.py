@@ -17,8 +17,11 @@ from everybody.fit import (
     p_step,
     parse_schedule,
     q_step,
+    theta_distance,
 )
-from everybody.fit.qstep import theta_distance
+from everybody.fit.pstep import HeadOnlyNetwork, WeightGradRecorder, per_sample_linear
+from everybody.regressor import Regressor, RegressorConfig
+from everybody.regressor.output import RegressorOutput
 
 
 def test_parse_schedule():
@@ -66,7 +69,7 @@ def test_q_step_reduces_keypoint_error(anny_coarse):
 
 
 class _TinyRegressor(torch.nn.Module):
-    """A minimal regressor with the real interface (config.crop_size, dict output)."""
+    """A minimal regressor with the real interface (config.crop_size, RegressorOutput)."""
 
     class config:  # noqa: N801 - mimics RegressorConfig's attribute access
         crop_size = 8
@@ -82,7 +85,8 @@ class _TinyRegressor(torch.nn.Module):
 
     def forward(self, x):
         out = self.mean + self.head(self.net(x)) * 0.1
-        return {"pose": out[:, :66].reshape(-1, 22, 3), "shape": out[:, 66:72], "cam": out[:, 72:]}
+        pose = out[:, :66].reshape(-1, 22, 3)
+        return RegressorOutput(pose=pose, shape=out[:, 66:72], cam=out[:, 72:], rotmat=pose, pose6d=pose)
 
 
 def test_p_step_samples_are_independent(anny_coarse):
@@ -103,7 +107,7 @@ def test_p_step_samples_are_independent(anny_coarse):
     # And fine-tuning moved the prediction away from the plain forward.
     with torch.no_grad():
         plain = net(targets.proxy)
-    assert not torch.allclose(plain["pose"], both.pose)
+    assert not torch.allclose(plain.pose, both.pose)
 
 
 def test_fit_batch_unknown_method(anny_coarse):
@@ -114,8 +118,6 @@ def test_fit_batch_unknown_method(anny_coarse):
 
 def test_head_only_p_step_matches_forward_and_moves(anny_coarse):
     """trainable="head": same predictions as the full network before fine-tuning, trunk untouched."""
-    from everybody.regressor import Regressor, RegressorConfig
-
     torch.manual_seed(0)
     cfg = RegressorConfig(crop_size=32, channels=(8, 8, 16, 16), blocks=(1, 1, 1), head_channels=8,
                           feature_dim=32, hidden_dim=32)  # fmt: skip
@@ -126,7 +128,8 @@ def test_head_only_p_step_matches_forward_and_moves(anny_coarse):
     with torch.no_grad():
         a, b, plain = head(x), full(x), net(x)
     for k in ("pose", "shape", "cam"):
-        assert torch.allclose(a[k], plain[k], atol=1e-5) and torch.allclose(b[k], plain[k], atol=1e-5)
+        ak, bk, pk = getattr(a, k), getattr(b, k), getattr(plain, k)
+        assert torch.allclose(ak, pk, atol=1e-5) and torch.allclose(bk, pk, atol=1e-5)
     assert not any(k.startswith("backbone.stages") for k in head.params)
     # per-sample copies: the head layers, without the weights of the fixed-input layers
     # (fine-tuned as output offsets by FixedInputAdam)
@@ -138,14 +141,13 @@ def test_head_only_p_step_matches_forward_and_moves(anny_coarse):
     assert len(head.params) < len(full.params)
     with pytest.raises(ValueError, match="trainable"):
         PerSampleRegressor(net, 2, trainable="some")
-    with pytest.raises(ValueError, match="lacks trunk, head"):
+    assert isinstance(net, HeadOnlyNetwork) and not isinstance(torch.nn.Linear(2, 2), HeadOnlyNetwork)
+    with pytest.raises(ValueError, match="not a HeadOnlyNetwork"):
         PerSampleRegressor(torch.nn.Linear(2, 2), 2, trainable="head")
 
 
 def _small_head_problem(body):
     """A small Regressor (seed 0), two camera targets with a random proxy input, an Objective."""
-    from everybody.regressor import Regressor, RegressorConfig
-
     torch.manual_seed(0)
     cfg = RegressorConfig(crop_size=32, channels=(8, 8, 16, 16), blocks=(1, 1, 1), head_channels=8,
                           feature_dim=32, hidden_dim=32)  # fmt: skip
@@ -166,7 +168,7 @@ def test_head_only_p_step_samples_are_independent(anny_coarse):
     assert torch.allclose(both.shape[:1], one.shape, atol=1e-5)
     with torch.no_grad():
         plain = net(targets.proxy)
-    assert not torch.allclose(plain["pose"], both.pose)
+    assert not torch.allclose(plain.pose, both.pose)
 
 
 def test_head_only_p_step_fixed_input_layers_match_weight_copies(anny_coarse):
@@ -216,8 +218,36 @@ class _NoFixedInputs(torch.nn.Module):
     def trunk(self, x):
         return self.inner.trunk(x)
 
-    def head(self, feats, weights=None, recorder=None):
-        return self.inner.head(feats, weights=weights, recorder=recorder)
+    def head(self, feats, linear=None):
+        return self.inner.head(feats, linear)
 
     def fixed_inputs(self, feats):
         return {}
+
+
+def test_weight_grad_recorder_matches_autograd():
+    """Head weight gradients from one batched product per layer (fc1, fc2 and dec are used three
+    times by the IEF loop) equal autograd's sum of outer products; bias gradients are autograd's."""
+    torch.manual_seed(0)
+    cfg = RegressorConfig(channels=(8, 8, 16, 16), blocks=(1, 1, 1), head_channels=8, feature_dim=32, hidden_dim=32)
+    net = Regressor(cfg, mean_root=torch.tensor([1.5, 0.0, 0.0]), mean_shape=torch.full((6,), 0.5)).eval()
+    feat = net.trunk(torch.randn(3, cfg.in_channels, cfg.crop_size, cfg.crop_size)).detach()
+    own = dict(net.named_parameters())
+    names = [f"{n}.{p}" for n in net.head_layer_names() for p in ("weight", "bias")]
+    base = {k: own[k].detach()[None].repeat(3, *([1] * own[k].ndim)) for k in names}
+    base = {k: v + 0.01 * torch.randn_like(v) for k, v in base.items()}
+
+    def loss(out: RegressorOutput) -> torch.Tensor:
+        return sum((t**2).sum() for t in (out.pose6d, out.shape, out.cam))
+
+    ref = {k: v.clone().requires_grad_() for k, v in base.items()}
+    loss(net.head(feat, lambda n, x: per_sample_linear(x, ref[n + ".weight"], ref[n + ".bias"]))).backward()
+    rec = WeightGradRecorder()
+    got = {k: v.clone().requires_grad_(not k.endswith(".weight")) for k, v in base.items()}
+    loss(net.head(feat, lambda n, x: rec.linear(n, x, got[n + ".weight"], got[n + ".bias"]))).backward()
+    grads = rec.weight_grads()
+    assert set(grads) == set(net.head_layer_names()) and rec.logs == {}
+    for k in names:
+        g = grads[k[: -len(".weight")]] if k.endswith(".weight") else got[k].grad
+        assert g.shape == ref[k].shape
+        assert torch.allclose(g, ref[k].grad, rtol=1e-4, atol=1e-6 * float(ref[k].grad.abs().max()) + 1e-9), k

@@ -6,10 +6,13 @@ import numpy as np
 import pytest
 import torch
 
+from everybody import regressor as reg
 from everybody.data import Dataset, DatasetWriter, load_batch, read_fits
-from everybody.data.synth import SynthConfig, generate
 from everybody.fit import FitConfig, QStepConfig, build_targets, fit_dataset
+from everybody.fit.objective import Objective, Targets
 from everybody.fit.recover import RecoveryConfig
+from everybody.fit.targets import _inside_image
+from everybody.synth import SynthConfig, generate
 
 
 @pytest.fixture(scope="module")
@@ -61,8 +64,6 @@ def test_mixed_batch_fits_every_item(mixed, tmp_path):
 
 
 def test_targets_of_a_mixed_batch(mixed):
-    from everybody import regressor as reg
-
     ds = Dataset(mixed)
     batch = load_batch(ds, [0, 1, 2, 3], ragged=True)
     assert isinstance(batch["mask"], list)
@@ -74,8 +75,6 @@ def test_targets_of_a_mixed_batch(mixed):
 
 
 def test_crop_pixels_outside_the_image_are_unknown():
-    from everybody.fit.run import _inside_image
-
     boxes = torch.tensor([[64.0, 64.0, 100.0], [64.0, 120.0, 100.0]])  # the second hangs off the bottom
     valid = _inside_image(boxes, torch.tensor([[128, 128], [128, 128]]), 10)
     assert valid.shape == (2, 1, 10, 10)
@@ -84,8 +83,6 @@ def test_crop_pixels_outside_the_image_are_unknown():
 
 
 def test_large_images_are_fitted_in_normalised_pixels(mixed):
-    from everybody import regressor as reg
-
     ds = Dataset(mixed)
     batch = load_batch(ds, [1], ragged=True)
     batch["keypoints"][..., :2] *= 8  # a 2560 px photo
@@ -104,8 +101,6 @@ def test_priors_for_a_waist_cut_person():
     import math
 
     import everybody as eb
-    from everybody.fit.objective import Objective, Targets
-
     body = eb.body.load("anny", topology="notoes_collapse10pc")
     obj = Objective(body)
     pose = body.zero_pose(2)

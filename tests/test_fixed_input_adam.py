@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from everybody.fit.fixed_input_adam import FixedInputAdam
+from everybody.fit.pstep import FixedInputAdam
 
 
 def _run(steps: int, lr: float, reset_at: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -20,9 +20,9 @@ from typer.testing import CliRunner
 
 from everybody.cli import app
 from everybody.data import DataError, FitWriter, read_fits
-from everybody.data.synth import SynthConfig, generate
 from everybody.evaluate import evaluate
 from everybody.fit import FitConfig, fit_dataset
+from everybody.synth import SynthConfig, generate
 
 FAST = FitConfig(method="regressor")
 
@@ -102,7 +102,7 @@ def test_all_background_mask_is_implausible_and_eval_counts_it(tiny, tmp_path):
 def test_plausibility_limits(tiny, tmp_path):
     from dataclasses import replace
 
-    from everybody.fit.run import Plausibility
+    from everybody.fit.config import Plausibility
 
     cfg = replace(FAST, plausibility=Plausibility(height_m=(2.5, 2.7)))  # nobody is that tall
     summary = fit_dataset(tiny, tmp_path / "o", cfg, batch_size=4, progress=False)
@@ -278,7 +278,7 @@ class _Evil:
 
 
 def test_smpl_and_prior_files_are_never_unpickled_unsafely(tmp_path):
-    from everybody.body.smpl import read_smpl_file
+    from everybody.body.smpl_file import read_smpl_file
     from everybody.priors_smpl import GMMPosePrior
 
     marker = tmp_path / "pwned"
@@ -337,17 +337,17 @@ _values = st.one_of(
        st.integers(min_value=0, max_value=2))  # fmt: skip
 def test_eval_reader_isolates_any_bad_entry(tmp_path_factory, edits, target):
     """Any mutation of an images entry makes that entry (and its duplicates) a failure, never a crash."""
-    from everybody.evaluate import _EvalDataset
+    from everybody.evaluate import eval_view
 
     root = tmp_path_factory.mktemp("h")
     images = [{"id": i, "file_name": f"s{i}.png", "width": 8, "height": 8} for i in range(3)]
     for key, val in edits:
         images[target][key] = val
     (root / "annotations.json").write_text(json.dumps({"images": images}))
-    view = _EvalDataset(root)
-    assert len(view.ds.stems) + len(view.failures) == 3
-    assert len(set(view.ds.stems)) == len(view.ds.stems)
-    for f in view.failures:
+    ds, failures = eval_view(root)
+    assert len(ds.stems) + len(failures) == 3
+    assert len(set(ds.stems)) == len(ds.stems)
+    for f in failures:
         assert "\n" not in f["reason"] and "annotations.json" in f["reason"]
 
 

@@ -27,14 +27,14 @@ from typer.testing import CliRunner
 
 from everybody.cli import app
 from everybody.data import Dataset, read_fits
-from everybody.data.synth import SynthConfig, generate
 from everybody.fit import label_ray
+from everybody.fit.config import FitConfig
 from everybody.fit.label_ray import RayConfig, fit_pool_ray
 from everybody.fit.labels import keep_labels, label_pool, parse_label_rule
 from everybody.fit.pstep import PStepConfig
 from everybody.fit.qstep import QStepConfig
 from everybody.fit.recover import RecoveryConfig
-from everybody.fit.run import FitConfig
+from everybody.synth import SynthConfig, generate
 
 N = 6
 CORRUPT = "pool_000004"
@@ -248,7 +248,7 @@ from everybody.fit.labels import label_pool
 from everybody.fit.pstep import PStepConfig
 from everybody.fit.recover import RecoveryConfig
 from everybody.fit.qstep import QStepConfig
-from everybody.fit.run import FitConfig
+from everybody.fit.config import FitConfig
 
 commit = label_ray._commit
 def slow_commit(*args, **kw):  # a slow driver, so that the test can kill it between two commits
@@ -309,7 +309,7 @@ def test_without_ray_label_works_in_one_process(pool, single, tmp_path, monkeypa
 
 def test_max_label_loss_drops_poor_labels(single, anny_coarse, tmp_path):
     from everybody import regressor as reg
-    from everybody.regressor.train import load_train_data
+    from everybody.regressor.train_data import load_train_data
 
     ds = single / "dataset"
     losses = sorted(r["label_loss"] for r in _labels(single)["items"] if r["status"] == "labeled")

@@ -20,6 +20,7 @@ import trimesh
 from PIL import Image, ImageFilter
 
 from everybody import render
+from everybody.camera import project
 from everybody.data import FitWriter
 from everybody.measure import measure_girths, scale_factor, scale_measurements
 from everybody.viz.overlays import PART_COLORS, mesh_view_size, render_mesh_view
@@ -91,7 +92,7 @@ def _project(p):
 
 
 def _labels(vcam, faces, fparts):
-    pix, z = render.project_perspective(torch.tensor(vcam, dtype=torch.float32)[None], torch.tensor(K).float()[None])
+    pix, z = project(torch.tensor(vcam, dtype=torch.float32)[None], torch.tensor(K).float()[None])
     return render.hard_part_labels(pix, z, torch.tensor(faces), torch.tensor(fparts), (H, W))[0].numpy()
 
 

@@ -10,10 +10,10 @@ import torch
 from typer.testing import CliRunner
 
 from everybody.cli import app
-from everybody.data.synth import SynthConfig, generate
 from everybody.evaluate import evaluate
 from everybody.fit import FitConfig, PStepConfig, QStepConfig, fit_dataset
 from everybody.fit.recover import RecoveryConfig
+from everybody.synth import SynthConfig, generate
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +95,7 @@ def test_regressor_output_is_finite(tiny):
     net = reg.load_default()
     t = build_targets(load_batch(Dataset(tiny), [0, 1]), net, 64, "cpu")
     pred = net(t.proxy)
-    assert all(torch.isfinite(v).all() for v in pred.values())
+    assert all(torch.isfinite(v).all() for v in (pred.pose, pred.shape, pred.cam, pred.rotmat, pred.pose6d))
 
 
 def test_label_pool_makes_a_training_set(tmp_path):

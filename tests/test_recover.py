@@ -6,14 +6,15 @@ import pytest
 import roma
 import torch
 
+from everybody import regressor as reg
 from everybody.body.anny import ANNY_BODY_JOINTS
 from everybody.data import Dataset, load_batch
-from everybody.data.synth import SynthConfig, generate
 from everybody.fit import FitConfig, PStepConfig, QStepConfig, build_targets, fit_dataset
-from everybody.fit.objective import Objective
-from everybody.fit.qstep import Theta
-from everybody.fit.recover import RecoveryConfig, diagnose, flipped, mirror_pairs, mirrored, recover
+from everybody.fit.objective import LossWeights, Objective
+from everybody.fit.recover import RecoveryConfig, body_up, diagnose, flipped, mirror_pairs, mirrored, recover
 from everybody.fit.run import fit_batch
+from everybody.fit.theta import Theta
+from everybody.synth import SynthConfig, generate
 
 
 def test_mirror_pairs_and_involutions(anny_coarse):
@@ -31,8 +32,6 @@ def test_mirror_pairs_and_involutions(anny_coarse):
 
 
 def test_flip_turns_the_body_around(anny_coarse):
-    from everybody.fit.recover import body_up
-
     pose = anny_coarse.zero_pose(1)
     pose[:, 0] = anny_coarse.upright_orient
     j0 = anny_coarse(pose, anny_coarse.mean_shape(1)).joints[0]
@@ -51,13 +50,10 @@ def item(tmp_path_factory):
 
 
 def test_recover_picks_the_flip_and_converges(item, anny_coarse):
-    from everybody import regressor as reg
-    from everybody.fit.recover import body_up
-
     ds = Dataset(item)
     net = reg.load_default()
     targets = build_targets(load_batch(ds, [0, 1]), net, 64, "cpu")
-    objective = Objective(anny_coarse)
+    objective = Objective(anny_coarse, render=FitConfig().render)  # the fit's narrow blur
     gt, terms = fit_batch(targets, net, objective, FitConfig(method="smplify", q_step=QStepConfig(iters=40, lr=1e-2)))
     cfg = RecoveryConfig(starts=("stay", "flip"), iters=30)
     assert all(diagnose(gt, terms, targets, objective, cfg)["converged"])  # a good fit converges
@@ -93,9 +89,6 @@ def test_summary_records_convergence(item, tmp_path):
 
 def test_unseen_limbs_prior(item, anny_coarse):
     """LossWeights.unseen_pose holds limb joints that no keypoint below them constrains."""
-    from everybody import regressor as reg
-    from everybody.fit.objective import LossWeights
-
     ds = Dataset(item)
     targets = build_targets(load_batch(ds, [0, 1]), reg.load_default(), 64, "cpu")
     targets.keypoints[0, [13, 15], 2] = 0.0  # item 0: left knee and ankle unlabelled

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from everybody import regressor
+from everybody import rotations as rot
 from everybody.camera import crop_intrinsics
-from everybody.regressor import rotations as rot
 from everybody.regressor.model import Regressor, RegressorConfig
 
 SMALL = RegressorConfig(channels=(8, 8, 16, 16), blocks=(1, 1, 1), head_channels=8, feature_dim=32, hidden_dim=32)
@@ -189,12 +189,12 @@ def test_forward_shapes_and_mean_init():
     x = torch.zeros(3, SMALL.in_channels, SMALL.crop_size, SMALL.crop_size)
     with torch.no_grad():
         out = reg(x)
-    assert out["pose6d"].shape == (3, 22, 6) and out["pose"].shape == (3, 22, 3)
-    assert out["rotmat"].shape == (3, 22, 3, 3) and out["shape"].shape == (3, 6) and out["cam"].shape == (3, 3)
+    assert out.pose6d.shape == (3, 22, 6) and out.pose.shape == (3, 22, 3)
+    assert out.rotmat.shape == (3, 22, 3, 3) and out.shape.shape == (3, 6) and out.cam.shape == (3, 3)
     # the head starts near the mean parameters (small last layer)
-    assert torch.allclose(out["cam"], torch.tensor([0.9, 0.0, 0.0]).expand(3, 3), atol=0.05)
-    assert torch.allclose(out["pose"][:, 0], torch.tensor([math.pi / 2, 0.0, 0.0]).expand(3, 3), atol=0.05)
-    assert torch.allclose(out["shape"], torch.full((3, 6), 0.5), atol=0.05)
+    assert torch.allclose(out.cam, torch.tensor([0.9, 0.0, 0.0]).expand(3, 3), atol=0.05)
+    assert torch.allclose(out.pose[:, 0], torch.tensor([math.pi / 2, 0.0, 0.0]).expand(3, 3), atol=0.05)
+    assert torch.allclose(out.shape, torch.full((3, 6), 0.5), atol=0.05)
     with pytest.raises(ValueError, match="crop_size"):
         RegressorConfig(crop_size=100)
 
@@ -221,38 +221,9 @@ def test_proxy_statistics_and_trunk_head_split():
     reg = small_regressor().eval()
     with torch.no_grad():
         a, b = reg(x), reg.head(reg.trunk(x))
-    assert all(torch.allclose(a[k], b[k]) for k in a)
+    assert all(torch.allclose(getattr(a, k), getattr(b, k)) for k in ("pose6d", "rotmat", "pose", "shape", "cam"))
     # checkpoints written before proxy_features existed load without them
     assert not RegressorConfig.from_dict({"crop_size": 128}).proxy_features
-
-
-def test_weight_grad_recorder_matches_autograd():
-    """Head weight gradients from one batched product per layer (fc1, fc2 and dec are used three
-    times by the IEF loop) equal autograd's sum of outer products; bias gradients are autograd's."""
-    from everybody.regressor.model import WeightGradRecorder
-
-    torch.manual_seed(0)
-    net = small_regressor().eval()
-    feat = net.trunk(torch.randn(3, net.config.in_channels, net.config.crop_size, net.config.crop_size)).detach()
-    own = dict(net.named_parameters())
-    names = [f"{n}.{p}" for n in net.head_layer_names() for p in ("weight", "bias")]
-    base = {k: own[k].detach()[None].repeat(3, *([1] * own[k].ndim)) for k in names}
-    base = {k: v + 0.01 * torch.randn_like(v) for k, v in base.items()}
-
-    def loss(out: dict) -> torch.Tensor:
-        return sum((out[k] ** 2).sum() for k in ("pose6d", "shape", "cam"))
-
-    ref = {k: v.clone().requires_grad_() for k, v in base.items()}
-    loss(net.head(feat, weights=ref)).backward()
-    rec = WeightGradRecorder()
-    got = {k: v.clone().requires_grad_(not k.endswith(".weight")) for k, v in base.items()}
-    loss(net.head(feat, weights=got, recorder=rec)).backward()
-    grads = rec.weight_grads()
-    assert set(grads) == set(net.head_layer_names()) and rec.logs == {}
-    for k in names:
-        g = grads[k[: -len(".weight")]] if k.endswith(".weight") else got[k].grad
-        assert g.shape == ref[k].shape
-        assert torch.allclose(g, ref[k].grad, rtol=1e-4, atol=1e-6 * float(ref[k].grad.abs().max()) + 1e-9), k
 
 
 def test_vmap_functional_call_matches_plain_forwards():
@@ -276,10 +247,10 @@ def test_vmap_functional_call_matches_plain_forwards():
         with torch.no_grad():
             ref = regs[k](x[k])
         for key in ("pose6d", "pose", "shape", "cam"):
-            assert torch.allclose(out[key][k], ref[key], atol=1e-5), key
+            assert torch.allclose(getattr(out, key)[k], getattr(ref, key), atol=1e-5), key
     # gradients through per-sample copies (the P-step's use)
     p = {n: v.detach().clone().requires_grad_() for n, v in params.items()}
-    loss = vmap(one)(p, buffers, x)["cam"].square().sum()
+    loss = vmap(one)(p, buffers, x).cam.square().sum()
     loss.backward()
     assert all(torch.isfinite(v.grad).all() for v in p.values() if v.grad is not None)
 
@@ -291,7 +262,7 @@ def test_vmap_functional_call_matches_plain_forwards():
 
 def _write_tiny_dataset(root, body, n: int = 4, size: int = 128, with_gt: bool = True, seed: int = 0):
     """A tiny FORMAT.md dataset from random Anny bodies: projected keypoints, box masks, gt (coarse mesh)."""
-    from everybody.data.random_bodies import write_random_bodies
+    from everybody.synth.random_bodies import write_random_bodies
 
     write_random_bodies(root, body, n, size, focal=200.0, pose_std=0.1, transl_std=0.1, seed=seed, with_gt=with_gt,
                         head_band=True)  # fmt: skip
@@ -317,7 +288,7 @@ def test_tiny_training_writes_checkpoint_and_resumes(tiny_data, tmp_path):
         progress=False,
         num_workers=1,
         regressor=SMALL,
-        weights=regressor.LossWeights(mask_iou=0.5),  # L_shape on the 2D-only pool
+        weights=regressor.TrainLossWeights(mask_iou=0.5),  # L_shape on the 2D-only pool
         mask_size=32,
         log_file=str(tmp_path / "log.jsonl"),
         log_every=1,
@@ -403,5 +374,5 @@ def test_default_checkpoint_small_and_finite():
     x = regressor.encode_proxy(kp, None, boxes, reg.config.crop_size, reg.config.heatmap_sigma)
     with torch.no_grad():
         out = reg(x)
-    assert all(torch.isfinite(v).all() for v in out.values())
-    assert (out["cam"][:, 0] > 0).all()
+    assert all(torch.isfinite(v).all() for v in (out.pose6d, out.rotmat, out.pose, out.shape, out.cam))
+    assert (out.cam[:, 0] > 0).all()

@@ -10,7 +10,10 @@ import pytest
 import torch
 
 from everybody import render
+from everybody.camera import project
 from everybody.render import pairs as P
+from everybody.render import soft
+from everybody.render.front import front_faces, rasterize_front, ray_hits
 
 # ----------------------------------------------------------------------------- reference
 
@@ -237,13 +240,11 @@ def test_gradcheck_soft_masks_and_silhouette():
 
 
 def test_edge_neighbours():
-    from everybody.render.pairs import edge_neighbours
-
     # faces 0 and 1 share edge 0-2 (opposite directions), face 2 shares 0-1 with face 0,
     # face 3 repeats edge 1->2 in face 0's direction (inconsistent winding: no neighbour)
     faces = torch.tensor([[0, 1, 2], [0, 2, 3], [1, 0, 4], [1, 2, 5]])
-    assert edge_neighbours(faces).tolist() == [[2, -1, 1], [0, -1, -1], [0, -1, -1], [-1, -1, -1]]
-    assert edge_neighbours(torch.zeros(0, 3, dtype=torch.long)).shape == (0, 3)
+    assert P.edge_neighbours(faces).tolist() == [[2, -1, 1], [0, -1, -1], [0, -1, -1], [-1, -1, -1]]
+    assert P.edge_neighbours(torch.zeros(0, 3, dtype=torch.long)).shape == (0, 3)
 
 
 def test_internal_edges_leave_no_groove():
@@ -278,8 +279,6 @@ def test_gradcheck_with_merged_internal_edges():
 def test_depth_softmax_one_pass_equals_max_pass(monkeypatch):
     """The fixed-offset weights (one pass) and the per-pixel-maximum ones give the same masks and
     gradients; a gamma too small for the one-pass range takes the second path and stays finite."""
-    from everybody.render import soft
-
     pix, dep, faces, parts = _tiny_scene(torch.float32)
     cfg = render.SoftRenderConfig(sigma=1.0, gamma=0.01, cull_backfaces=False)
     w = torch.rand(1, 6, 10, 13, generator=torch.Generator().manual_seed(3))
@@ -361,7 +360,7 @@ def _posed_anny(model, size: int, dtype=torch.float32, focal: float | None = Non
     v[..., 2] += 3.0
     f = focal if focal is not None else 200.0 * size / 128
     K = torch.tensor([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]], dtype=dtype)
-    return render.project_perspective(v, K)
+    return project(v, K)
 
 
 def test_soft_matches_hard_on_anny(anny_full):
@@ -388,10 +387,30 @@ def test_soft_matches_hard_on_anny(anny_full):
         assert float(render.soft_iou_loss(probs, hard, one)) < 0.5, k
 
 
-def test_project_perspective_convention():
+def test_front_rasterizer_matches_hard_on_anny(anny_full):
+    """The synthetic world's float32 front-face z-buffer gives the exact renderer's labels on a
+    closed body (but for pixel centres within float error of an edge), and its rays hit the
+    z-buffer's surface first."""
+    m = anny_full
+    pix, dep = _posed_anny(m, 128)
+    f1, b1, z1 = rasterize_front(pix, dep, m.faces, (128, 128))
+    f2, b2, z2 = render.rasterize(pix, dep, m.faces, (128, 128))
+    assert int((f1 != f2).sum()) <= 16 and int((f1 >= 0).sum()) > 2000
+    same = (f1 == f2) & (f1 >= 0)
+    torch.testing.assert_close(z1[same], z2[same], atol=1e-4, rtol=0)
+    torch.testing.assert_close(b1[same], b2[same], atol=1e-4, rtol=0)
+    front = front_faces(pix, dep, m.faces)
+    assert torch.equal(rasterize_front(pix, dep, m.faces, (128, 128), front=front)[0], f1)
+    q = torch.tensor([[[64.5, 64.5], [0.5, 0.5]]])  # the body's centre, a background corner
+    ray, z, face = ray_hits(front, q)
+    assert set(ray.tolist()) == {0}
+    assert float(z.min()) == float(z1[0, 64, 64]) and int(face[z.argmin()]) == int(f1[0, 64, 64])
+
+
+def test_project_convention():
     K = torch.tensor([[300.0, 0.0, 64.0], [0.0, 310.0, 48.0], [0.0, 0.0, 1.0]])
     pts = torch.tensor([[[0.0, 0.0, 3.0], [0.3, -0.6, 3.0], [1.0, 1.0, -1.0]]])
-    pix, z = render.project_perspective(pts, K)
+    pix, z = project(pts, K)
     assert torch.allclose(pix[0, 0], torch.tensor([64.0, 48.0]))  # optical axis -> (cx, cy)
     assert torch.allclose(pix[0, 1], torch.tensor([64.0 + 30.0, 48.0 - 62.0]))
     assert torch.isfinite(pix).all() and z[0, 2] == -1.0

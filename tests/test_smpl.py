@@ -14,25 +14,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import roma
 import scipy.sparse
 import torch
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 import everybody.body
+from everybody.body.keypoints import COCO17_NAMES
 from everybody.body.smpl import (
-    COCO17_NAMES,
     COCO_BODY_SMPL_JOINTS,
     COCO_FACE_VERTEX_IDS,
     SMPL_JOINT_TO_PART,
     SMPL_PARENTS,
-    SMPLFileError,
-    axis_angle_to_matrix,
     load_smpl,
-    matrix_to_axis_angle,
-    read_smpl_file,
-    rot6d_to_matrix,
 )
+from everybody.body.smpl_file import SMPLFileError, read_smpl_file
+from everybody.rotations import axis_angle_to_rotmat, rot6d_to_rotmat
 
 JOINTS = np.array(
     [
@@ -432,16 +430,17 @@ def test_anthropometry(world: dict, tmp_path: Path) -> None:
 
 
 def test_rotation_helpers() -> None:
+    """The rotations SMPL, SPIN and VPoser use: half-angle Rodrigues, roma's inverse, SPIN's 6D layout."""
     gen = torch.Generator().manual_seed(0)
     rv = torch.randn(64, 3, generator=gen, dtype=torch.float64)
     rv[0] = 0.0
     rv[1] = 1e-5
     ref = torch.from_numpy(Rotation.from_rotvec(rv.numpy()).as_matrix())
-    assert torch.allclose(axis_angle_to_matrix(rv), ref, atol=1e-12)
+    assert torch.allclose(axis_angle_to_rotmat(rv, form="half_angle"), ref, atol=1e-12)
     rv_small = rv[torch.linalg.norm(rv, dim=-1) < np.pi]
-    assert torch.allclose(matrix_to_axis_angle(axis_angle_to_matrix(rv_small)), rv_small, atol=1e-9)
+    assert torch.allclose(roma.rotmat_to_rotvec(axis_angle_to_rotmat(rv_small, form="half_angle")), rv_small, atol=1e-9)
     r6 = torch.randn(10, 6, generator=gen, dtype=torch.float64)
-    rm = rot6d_to_matrix(r6)
+    rm = rot6d_to_rotmat(r6, layout="spin")
     assert torch.allclose(
         rm @ rm.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(10, 3, 3), atol=1e-12
     )

@@ -44,12 +44,13 @@ def _spin_state(seed: int = 0) -> dict[str, torch.Tensor]:
 def _render_silhouette(model, pose: np.ndarray, betas: np.ndarray, transl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(COCO-17 pixels (17, 2), silhouette (SIZE, SIZE) uint8 0/1) of one SMPL body in SSP-3D's camera."""
     from everybody import render
+    from everybody.camera import project
 
     K = torch.tensor([[FOCAL, 0, SIZE / 2], [0, FOCAL, SIZE / 2], [0, 0, 1]], dtype=torch.float32)[None]
     with torch.no_grad():
         out = model(torch.as_tensor(pose, dtype=torch.float32).view(1, 24, 3),
                     torch.as_tensor(betas, dtype=torch.float32)[None], torch.as_tensor(transl, dtype=torch.float32)[None])  # fmt: skip
-        pix, depth = render.project_perspective(out.vertices, K)
+        pix, depth = project(out.vertices, K)
         lab = render.hard_part_labels(pix, depth, model.faces, model.face_parts, (SIZE, SIZE))
         j = out.joints[0]
         kp = (K[0, :2, :2] @ (j[:, :2] / j[:, 2:]).T).T + K[0, :2, 2]
@@ -151,7 +152,7 @@ def test_convert_fit_eval_smpl(files: dict[str, Path], dataset: Path, tmp_path: 
 def _fast_cfg(files: dict[str, Path], **kw):
     from dataclasses import replace
 
-    from everybody.fit.run import FitConfig
+    from everybody.fit.config import FitConfig
 
     cfg = FitConfig.preset("smpl", method="omr", schedule="1P1Q", model_path=str(files["smpl"]),
                            checkpoint=str(files["spin"]), mask_crop=64, **kw)  # fmt: skip
@@ -179,9 +180,10 @@ def test_benchmark_table1_layout_on_ssp3d(files: dict[str, Path], tmp_path: Path
 
 def test_spin_adapter_under_vmap_matches_the_network(files: dict[str, Path]) -> None:
     """The P-step's per-sample copies (vmap over functional_call) give SPIN's own prediction, and
-    predict_theta takes the HMROutput of the checkpoint loader as it is."""
+    predict_theta takes the RegressorOutput of the checkpoint loader as it is."""
     from everybody.fit.objective import Targets
-    from everybody.fit.pstep import PerSampleRegressor, predict_theta
+    from everybody.fit.pstep import PerSampleRegressor
+    from everybody.fit.theta import predict_theta
     from everybody.regressor.spin_adapter import load_spin_regressor
     from everybody.regressor.spin_hmr import load_spin_checkpoint
 
@@ -192,7 +194,7 @@ def test_spin_adapter_under_vmap_matches_the_network(files: dict[str, Path]) -> 
         hmr = load_spin_checkpoint(files["spin"])(x)
         copies = PerSampleRegressor(net, 2, "all")(x)
     for k in ("pose", "shape", "cam"):
-        torch.testing.assert_close(copies[k], direct[k], atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(getattr(copies, k), getattr(direct, k), atol=1e-4, rtol=1e-4)
     boxes = torch.tensor([[100.0, 120.0, 200.0], [90.0, 100.0, 150.0]])
     K = torch.tensor([[FOCAL, 0, 128.0], [0, FOCAL, 128.0], [0, 0, 1]]).expand(2, 3, 3)
     t = Targets(keypoints=torch.zeros(2, 17, 3), K=K, boxes=boxes, proxy=x)
@@ -285,7 +287,7 @@ def test_benchmark_table2_layout_on_h36m(files: dict[str, Path], tmp_path: Path)
     from dataclasses import replace
 
     from everybody.benchmark import format_real_benchmark, run_real_benchmark
-    from everybody.fit.run import Plausibility
+    from everybody.fit.config import Plausibility
     from test_convert import _image, _spin_npz
 
     root = tmp_path / "h36m"

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from everybody import render
+from everybody.camera import project
 from everybody.render import pairs as P
 from everybody.render import soft
 from test_render import quads  # one builder of quad scenes for both renderer test files
@@ -41,7 +42,7 @@ def _bodies(model, batch: int, size: int, seed: int = 0, yaw=None, shift=(0.0, 0
     v[..., 2] += 3.0
     f = 0.85 * size * 3.0 / 1.8 * scale
     K = torch.tensor([[f, 0.0, size * (0.5 + shift[0])], [0.0, f, size * (0.5 + shift[1])], [0.0, 0.0, 1.0]])
-    return render.project_perspective(v, K)
+    return project(v, K)
 
 
 def _run(pix, depth, faces, parts, size, backend, dtype=torch.float32, weight=None, **cfg):

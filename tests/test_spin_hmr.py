@@ -9,7 +9,10 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from everybody.fit.pstep import HeadOnlyNetwork, PerSampleRegressor, ShapeRows
+from everybody.regressor.spin_adapter import load_spin_regressor
 from everybody.regressor.spin_hmr import (
+    HEAD_LAYERS,
     CheckpointError,
     SpinHMR,
     cam_to_translation,
@@ -176,3 +179,24 @@ def test_mean_params_validation(tmp_path: Path) -> None:
 def test_cam_to_translation() -> None:
     t = cam_to_translation(torch.tensor([[0.9, 0.1, -0.2]]))
     assert torch.allclose(t, torch.tensor([[0.1, -0.2, 2 * 5000.0 / (224 * 0.9)]]))
+
+
+def test_spin_regressor_is_a_head_only_network(files: dict) -> None:
+    """SpinRegressor offers the head-only P-step's protocol: forward == head(trunk(x)), the head is
+    the IEF loop's linear layers, per-sample head copies give the network's own prediction, and the
+    recorder hands every copied head weight its gradient."""
+    net = load_spin_regressor(files["ckpt"])
+    assert isinstance(net, HeadOnlyNetwork) and isinstance(net, ShapeRows)
+    x = torch.randn(2, 3, 224, 224, generator=torch.Generator().manual_seed(2))
+    model = PerSampleRegressor(net, 2, "head")
+    assert set(model.params) == {f"hmr.{n}.{p}" for n in HEAD_LAYERS for p in ("weight", "bias")}
+    with torch.no_grad():
+        direct, split, copies = net(x), net.head(net.trunk(x)), model(x)
+    for k in ("pose", "shape", "cam"):
+        torch.testing.assert_close(getattr(split, k), getattr(direct, k))
+        torch.testing.assert_close(getattr(copies, k), getattr(direct, k), atol=1e-4, rtol=1e-4)
+    layer, rows = net.shape_rows()
+    assert model.params[layer + ".weight"][:, rows].shape == (2, 10, 1024)
+    model(x).cam.square().sum().backward()
+    model.finish_backward()
+    assert all(v.grad is not None and bool(torch.isfinite(v.grad).all()) for v in model.params.values())

@@ -1,4 +1,4 @@
-"""Synthetic world (everybody.data.synth, poses, shapes, shading): small, fast, CPU, deterministic."""
+"""Synthetic world (everybody.synth: generate, poses, shapes, shading): small, fast, CPU, deterministic."""
 
 from __future__ import annotations
 
@@ -12,20 +12,15 @@ import torch
 
 import everybody as eb
 from everybody import render
+from everybody.body.surface import vertex_normals
+from everybody.camera import project
 from everybody.data import Dataset
-from everybody.data.poses import (
-    FAMILIES,
-    NUM_POSE_UNIFORMS,
-    PoseConfig,
-    PoseSampler,
-    _dir_elev_plane,
-    _dir_flex_abd,
-    apply_view,
-    view_rotation,
-)
-from everybody.data.shading import vertex_normals
-from everybody.data.shapes import ShapeConfig, ShapeSampler, fast_anthropometry, sample_shapes
-from everybody.data.synth import KEYPOINT_PARTS, SynthConfig, fast_rasterize, generate, item_seed
+from everybody.render.front import rasterize_front
+from everybody.synth import SynthConfig, generate, item_seed
+from everybody.synth.pose_geometry import apply_view, dir_elev_plane, dir_flex_abd, view_rotation
+from everybody.synth.poses import FAMILIES, NUM_POSE_UNIFORMS, PoseConfig, PoseSampler
+from everybody.synth.shapes import ShapeConfig, ShapeSampler, fast_anthropometry, sample_shapes
+from everybody.synth.visibility import KEYPOINT_PARTS
 
 SIZE = 128
 WRISTS = {9: 3, 10: 4}  # COCO index -> mask label of its own arm
@@ -143,9 +138,9 @@ def test_visibility_agrees_with_depth_buffer(clean_train, model):
     V = torch.from_numpy(np.stack([g["vertices"] for g in gts]))
     J = torch.from_numpy(np.stack([g["joints3d"] for g in gts]))
     K = torch.from_numpy(np.stack([g["K"] for g in gts]))
-    vpix, vd = render.project_perspective(V, K)
+    vpix, vd = project(V, K)
     _, _, zbuf = render.rasterize(vpix, vd, model.faces, (SIZE, SIZE))
-    jpix, _ = render.project_perspective(J, K)
+    jpix, _ = project(J, K)
     radius = torch.cdist(J, V).amin(-1)
     n = {0: 0, 1: 0, 2: 0}
     for b, g in enumerate(gts):
@@ -290,8 +285,8 @@ def test_fast_rasterizer_matches_exact(clean_train, model):
     gts = [ds.load_gt(i) for i in range(2)]
     V = torch.from_numpy(np.stack([g["vertices"] for g in gts]))
     K = torch.from_numpy(np.stack([g["K"] for g in gts]))
-    pix, d = render.project_perspective(V, K)
-    f1, b1, z1 = fast_rasterize(pix, d, model.faces, (SIZE, SIZE))
+    pix, d = project(V, K)
+    f1, b1, z1 = rasterize_front(pix, d, model.faces, (SIZE, SIZE))
     f2, b2, z2 = render.rasterize(pix, d, model.faces, (SIZE, SIZE))
     assert (f1 == f2).float().mean() > 0.999
     same = (f1 == f2) & (f1 >= 0)
@@ -321,7 +316,7 @@ def _neutral_params(B: int) -> dict[str, torch.Tensor]:
     p = {k: zero.clone() for k in keys}
     for s in "LR":
         p.update({f"{k}_{s}": zero.clone() for k in side})
-        p[f"arm_dir_{s}"] = _dir_elev_plane(torch.full((B,), 10.0), zero)
+        p[f"arm_dir_{s}"] = dir_elev_plane(torch.full((B,), 10.0), zero)
     return p
 
 
@@ -340,7 +335,7 @@ def test_pose_sampler_reaches_targets_and_is_symmetric(model):
         p[f"elbow_{s}"] = torch.tensor([10.0, 90.0, 120.0])
         p[f"knee_{s}"] = torch.tensor([0.0, 90.0, 45.0])
         p[f"hip_flex_{s}"] = torch.tensor([0.0, 90.0, -20.0])
-        p[f"arm_dir_{s}"] = _dir_elev_plane(
+        p[f"arm_dir_{s}"] = dir_elev_plane(
             torch.tensor([20.0, 90.0, 160.0]), torch.tensor([0.0, 90.0, 30.0])
         )
     pose = ps._to_pose(p)
@@ -386,7 +381,7 @@ def test_view_and_upright_convention(model):
 def test_self_intersection_flags_hand_in_torso(model):
     ps = PoseSampler(model, PoseConfig())
     p = _neutral_params(2)
-    p["arm_dir_L"] = _dir_flex_abd(torch.full((2,), 10.0), torch.full((2,), 5.0))
+    p["arm_dir_L"] = dir_flex_abd(torch.full((2,), 10.0), torch.full((2,), 5.0))
     p["arm_twist_L"] = torch.tensor([50.0, 50.0])  # internal rotation: the forearm swings medially
     p["elbow_L"] = torch.tensor([10.0, 150.0])  # almost straight / folded into the belly
     pose = ps._to_pose(p)

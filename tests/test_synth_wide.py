@@ -13,12 +13,19 @@ import numpy as np
 import pytest
 import roma
 import torch
+from typer.testing import CliRunner
 
 import everybody as eb
+from everybody.benchmark import dataset_dir
+from everybody.camera import project
+from everybody.cli import app
 from everybody.data import Dataset
-from everybody.data.occluders import NUM_OCCLUDER_UNIFORMS, OccluderConfig, sample_occluders
-from everybody.data.poses import NUM_POSE_UNIFORMS, PoseSampler, _dir_elev_plane, _dir_flex_abd
-from everybody.data.poses_wide import (
+from everybody.render.front import rasterize_front
+from everybody.synth import FRAMINGS, SynthConfig, WideConfig, generate
+from everybody.synth.occluders import NUM_OCCLUDER_UNIFORMS, OccluderConfig, sample_occluders
+from everybody.synth.pose_geometry import dir_elev_plane, dir_flex_abd
+from everybody.synth.poses import NUM_POSE_UNIFORMS, PoseSampler, sample_poses
+from everybody.synth.poses_wide import (
     MAX_HARD_FACES,
     NUM_WIDE_POSE_UNIFORMS,
     WIDE_FAMILIES,
@@ -26,7 +33,6 @@ from everybody.data.poses_wide import (
     WIDE_LIMITS,
     WidePoseSampler,
 )
-from everybody.data.synth import FRAMINGS, SynthConfig, WideConfig, fast_rasterize, generate
 
 # Fingerprints of 8-item standard-world datasets (64 px, batch 8) made by the code before the
 # wide world existed (git HEAD 01b8e98): sha256 of synth.json, and per item: pose family, pose
@@ -224,7 +230,7 @@ def _neutral(B: int) -> dict[str, torch.Tensor]:
     p = {k: zero.clone() for k in keys}
     for s in "LR":
         p.update({f"{k}_{s}": zero.clone() for k in side})
-        p[f"arm_dir_{s}"] = _dir_flex_abd(torch.full((B,), 10.0), torch.full((B,), 30.0))
+        p[f"arm_dir_{s}"] = dir_flex_abd(torch.full((B,), 10.0), torch.full((B,), 30.0))
     return p
 
 
@@ -236,9 +242,9 @@ def test_self_intersection_on_the_new_families(model, wide_sampler):
     one = torch.ones(1)
     for s in "LR":
         p[f"hip_abd_{s}"][1] = -25.0  # both legs adducted: they pass through each other
-        p[f"arm_dir_{s}"][2] = _dir_elev_plane(90 * one, 130 * one)[0]  # straight arms crossing in front
+        p[f"arm_dir_{s}"][2] = dir_elev_plane(90 * one, 130 * one)[0]  # straight arms crossing in front
         p[f"elbow_{s}"][2] = 0.0
-        p[f"arm_dir_{s}"][3] = _dir_elev_plane(80 * one, 105 * one)[0]  # hands overlapping in front
+        p[f"arm_dir_{s}"][3] = dir_elev_plane(80 * one, 105 * one)[0]  # hands overlapping in front
         p[f"elbow_{s}"][3] = 0.0
     pose = wide_sampler._to_pose(p)
     with torch.no_grad():
@@ -250,8 +256,6 @@ def test_self_intersection_on_the_new_families(model, wide_sampler):
 
 
 def test_sample_poses_keeps_the_family_and_rejects(model, wide_sampler):
-    from everybody.data.poses import sample_poses
-
     B = 8
     g = torch.Generator().manual_seed(4)
     k = WIDE_FAMILIES.index("arms_crossed")
@@ -293,12 +297,10 @@ def test_occluder_sampler_geometry():
 
 
 def _rerender_labels(model, gt: dict, size: int) -> np.ndarray:
-    from everybody.render import project_perspective
-
     v = torch.as_tensor(gt["vertices"], dtype=torch.float64)[None]
     K = torch.as_tensor(gt["K"], dtype=torch.float64)[None]
-    pix, depth = project_perspective(v, K)
-    fi, _, _ = fast_rasterize(pix, depth, model.faces, (size, size))
+    pix, depth = project(v, K)
+    fi, _, _ = rasterize_front(pix, depth, model.faces, (size, size))
     lab = model.face_parts[fi.clamp_min(0)] + 1
     lab[fi < 0] = 0
     return lab[0].numpy()
@@ -388,8 +390,6 @@ def test_wide_generation_is_deterministic_and_recorded(tmp_path):
 
 
 def test_benchmark_dataset_dir_names_wide_splits(tmp_path):
-    from everybody.benchmark import dataset_dir
-
     d = dataset_dir("obese", 2, 1, root=tmp_path, poses="wide")
     assert d.name == "obese-wide-n2-s1"
     meta = json.loads((d / "synth.json").read_text())
@@ -399,10 +399,6 @@ def test_benchmark_dataset_dir_names_wide_splits(tmp_path):
 
 
 def test_cli_synth_poses_option(tmp_path):
-    from typer.testing import CliRunner
-
-    from everybody.cli import app
-
     out = tmp_path / "d"
     res = CliRunner().invoke(app, ["synth", str(out), "--split", "standard", "--n", "2", "--size", "48",
                                    "--poses", "wide", "--batch", "2"])  # fmt: skip

@@ -21,7 +21,7 @@ _apply_thread_defaults()  # first: before anything imports torch
 
 __version__ = "0.1.0"
 
-_SUBMODULES = {"body", "camera", "render", "data", "metrics", "losses", "priors", "fit", "regressor", "viz"}
+_SUBMODULES = {"body", "camera", "rotations", "render", "data", "metrics", "losses", "priors", "fit", "regressor", "viz"}
 
 
 __all__ = ["available_cpus", "configure_threads"]  # submodules load lazily: eb.body, eb.fit, ...

@@ -14,7 +14,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from everybody.fit.run import FitConfig, fit_dataset
+from everybody.fit.config import FitConfig
+from everybody.fit.run import fit_dataset
 
 # (label, method, shape loss, overrides)
 TABLE1: tuple[tuple[str, str, bool, dict], ...] = (
@@ -47,7 +48,7 @@ def dataset_dir(
     """Make (or reuse) a synthetic split; returns its directory. ``poses``: "standard" (today's
     splits, ``<split>-n<N>-s<seed>``) or "wide" (``<split>-wide-n<N>-s<seed>``)."""
     from everybody.body.anny import cache_dir
-    from everybody.data.synth import POSE_DISTRIBUTIONS, SynthConfig, generate
+    from everybody.synth import POSE_DISTRIBUTIONS, SynthConfig, generate
 
     if poses not in POSE_DISTRIBUTIONS:
         raise ValueError(f"poses: expected one of {', '.join(POSE_DISTRIBUTIONS)}, got {poses!r}")

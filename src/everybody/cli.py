@@ -81,8 +81,7 @@ def _check_device(device: str) -> str:
 
 
 def _check_schedule(schedule: str) -> None:
-    from everybody.fit.omr import parse_schedule
-    from everybody.fit.run import MAX_SCHEDULE_STEPS
+    from everybody.fit.config import MAX_SCHEDULE_STEPS, parse_schedule
 
     try:
         steps = parse_schedule(schedule)
@@ -111,7 +110,7 @@ def synth(
     """Generate a synthetic dataset with exact ground truth (FORMAT.md layout)."""
     from dataclasses import fields, replace
 
-    from everybody.data.synth import POSE_DISTRIBUTIONS, SPLITS, SynthConfig, generate
+    from everybody.synth import POSE_DISTRIBUTIONS, SPLITS, SynthConfig, generate
 
     if split not in SPLITS:
         _fail(ValueError(f"--split {split!r}: expected one of {', '.join(SPLITS)}"))
@@ -159,8 +158,8 @@ def train(
     import pickle
     from dataclasses import fields, replace
 
-    from everybody.regressor.train import TrainConfig
-    from everybody.regressor.train import train as run_train
+    from everybody.regressor.train_config import TrainConfig
+    from everybody.regressor.train_loop import train as run_train
 
     _check_range("--epochs", epochs, 1, 100_000)
     _check_range("--batch", batch, 1, 4096)
@@ -282,7 +281,8 @@ def fit(
     from dataclasses import replace
 
     from everybody import regressor as reg
-    from everybody.fit.run import METHODS, FitConfig, fit_dataset
+    from everybody.fit.config import METHODS, FitConfig
+    from everybody.fit.run import fit_dataset
 
     if method not in METHODS:
         _fail(ValueError(f"--method {method!r}: expected one of {', '.join(METHODS)}"))
@@ -321,7 +321,7 @@ def fit(
     photo_cfg = None if is_dataset else _photo_config(focal, parts, max_people, 2048)
     try:
         from everybody.detect import MissingExtra
-        from everybody.fit.omr import parse_schedule
+        from everybody.fit.config import parse_schedule
 
         parse_schedule(schedule)
         net = reg.load(checkpoint, device=device) if checkpoint and body != "smpl" else None  # photos: while detecting
@@ -429,8 +429,8 @@ def label(
     One process by default; on Ray with --workers N / --ray-address (the 'distributed' extra):
     shards of --batch items, resumable, every label written once, failures recorded per item."""
     from everybody.fit import label_ray as lr
+    from everybody.fit.config import FitConfig
     from everybody.fit.labels import label_pool
-    from everybody.fit.run import FitConfig
 
     _check_range("--batch", batch, 1, 1024)
     _check_range("--workers", workers, 1, 4096)
@@ -539,7 +539,7 @@ def benchmark(
     """Run all methods from the shipped regressor on a synthetic split and print the paper-style table;
     with --dataset, the paper's Table 1 (SSP-3D) or Table 2 (Human3.6M) from a SPIN network and SMPL."""
     from everybody.benchmark import format_benchmark, run_benchmark
-    from everybody.data.synth import POSE_DISTRIBUTIONS
+    from everybody.synth import POSE_DISTRIBUTIONS
 
     if dataset is not None:
         _real_benchmark(dataset, root, work, limit, batch, device, as_json,
@@ -584,7 +584,7 @@ def _real_benchmark(dataset: str, root: Path | None, work: Path | None, limit: i
                     as_json: bool, body_kw: dict) -> None:  # fmt: skip
     """``everybody benchmark --dataset``: convert + fit every method + eval, printed as the paper's table."""
     from everybody.benchmark import REAL_TABLES, format_real_benchmark, run_real_benchmark
-    from everybody.fit.run import FitConfig
+    from everybody.fit.config import FitConfig
 
     if dataset not in REAL_TABLES:
         _fail(ValueError(f"--dataset {dataset!r}: expected one of {', '.join(REAL_TABLES)}"))

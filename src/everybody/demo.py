@@ -119,7 +119,8 @@ def photo_demo(out: Path) -> dict | None:
 def run_demo(out: Path, n: int = 16) -> dict:
     """Run the demo into ``out``; prints the tables; returns the results."""
     from everybody.benchmark import dataset_dir, format_benchmark, run_benchmark, save_json
-    from everybody.fit.run import FitConfig, fit_dataset
+    from everybody.fit.config import FitConfig
+    from everybody.fit.run import fit_dataset
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

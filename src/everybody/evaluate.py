@@ -3,11 +3,13 @@
 Inputs follow ``docs/FORMAT.md``: ``FITS/fits/<stem>.npz`` (+ ``fits/summary.json``) and
 ``DATASET/annotations.json``, ``DATASET/gt/<stem>.npz``, ``DATASET/masks/<stem>.png``.
 
-* The dataset is read with the rules of ``everybody.data.Dataset`` (stems keep subfolders;
-  masks of mode L, P or 1; sizes checked against annotations.json; npz files by ``read_gt``),
-  item by item. Evaluation items are the images of ``annotations.json`` that have a
-  ``gt/<stem>.npz`` or a ``masks/<stem>.png``; every one is scored or listed as a failure with
-  its reason, never dropped silently. Failures: no fit npz, an unreadable fit, a fit marked
+* Everything is read by the format layer, ``everybody.data``, with its one rule each: stems keep
+  subfolders and the fit directory is ``FITS/fits`` if it exists, else ``FITS``
+  (``data.layout``); masks of mode L, P or 1 (``data.masks``); sizes checked against
+  annotations.json (``data.dataset``); npz files by ``data.records.read_gt``. ``images``
+  entries are checked one by one (``eval_view``). Evaluation items are the images of
+  ``annotations.json`` that have a ``gt/<stem>.npz`` or a ``masks/<stem>.png``; every one is
+  scored or listed as a failure with its reason, never dropped silently. Failures: no fit npz, an unreadable fit, a fit marked
   "failed" or "implausible" in the summary, an unreadable or out-of-range gt file (coordinates
   beyond 1e3 m), a mask of the wrong size, and ``images`` entries that break the dataset rules
   (duplicate stems or ids: every entry involved). ``n_gt`` counts them all.
@@ -28,6 +30,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -38,8 +41,16 @@ import numpy as np
 import torch
 
 from everybody import metrics as M
+from everybody.body import load_for_id
+from everybody.camera import project
+from everybody.data.annotations import parse_image_entries
+from everybody.data.dataset import Dataset
 from everybody.data.errors import DataError, DataFileNotFound
+from everybody.data.fits import read_fits
+from everybody.data.layout import ANNOTATIONS, SUMMARY, read_json, resolve_fits_dir
+from everybody.data.records import read_gt
 from everybody.io_utils import atomic_write_text
+from everybody.render import hard_part_labels
 
 __all__ = [
     "METRIC_KEYS",
@@ -49,7 +60,7 @@ __all__ = [
     "evaluate",
     "format_table",
     "write_per_item_csv",
-    "resolve_fits_dir",
+    "eval_view",
     "check_output_path",
 ]
 
@@ -104,10 +115,8 @@ class _Record:
 
 
 def _read_record(path: Path) -> _Record:
-    """Read a gt/fit npz with the dataset reader (``everybody.data.read_gt``) and range-check it;
-    raises DataError naming the file and the field."""
-    from everybody.data import read_gt
-
+    """Read a gt/fit npz with the format layer (``everybody.data.records.read_gt``) and
+    range-check it; raises DataError naming the file and the field."""
     d = read_gt(path)
     for key in ("joints3d", "vertices", "rest_vertices"):
         big = float(np.abs(d[key]).max(initial=0.0))
@@ -131,126 +140,19 @@ def _read_record(path: Path) -> _Record:
     return rec
 
 
-class _EvalDataset:
-    """The evaluation view of a dataset directory, read with the dataset reader's rules
-    (``everybody.data.Dataset``: stems keep subfolders, masks of mode L / P / 1, sizes checked
-    against annotations.json), but item by item: an ``images`` entry that breaks a rule (bad
-    file name or size, duplicate stem or id, bad camera) is a failure of that item, not of the
-    whole evaluation. Keypoint annotations are not needed and not read."""
-
-    def __init__(self, root: Path) -> None:
-        from everybody.data.dataset import (
-            ANNOTATIONS,
-            GT_DIR,
-            MASKS_DIR,
-            Dataset,
-            _check_stem,
-            _files_under,
-            _is_int,
-            _K_from_json,
-            _read_json,
-            _stem_of,
-        )  # fmt: skip
-
-        self.root = root
-        label = str(root / ANNOTATIONS)
-        obj = _read_json(root / ANNOTATIONS, label)
-        images = obj.get("images") if isinstance(obj, dict) else None
-        if not isinstance(images, list):
-            raise EvalInputError(label, "images", "expected a list")
-        self.failures: list[dict[str, str]] = []
-        rows: list[tuple[int, str, int, int, np.ndarray | None]] = []
-        stem_rows: dict[str, list[int]] = defaultdict(list)
-        id_rows: dict[int, list[int]] = defaultdict(list)
-        for i, im in enumerate(images):
-            f = f"images[{i}]"
-            try:
-                if not isinstance(im, dict):
-                    raise DataError(label, f, f"expected an object, got {type(im).__name__}")
-                fn = im.get("file_name")
-                _check_stem(fn, label, f"{f}.file_name")
-                stem = _stem_of(fn)
-                for key in ("width", "height"):
-                    v = im.get(key)
-                    if not _is_int(v) or not 0 < v <= 100_000:
-                        raise DataError(label, f"{f}.{key}", f"expected a positive integer <= 100000, got {v!r}")
-                k = _K_from_json(im["camera"], label, f"{f}.camera") if im.get("camera") is not None else None
-            except DataError as e:
-                name = im.get("file_name") if isinstance(im, dict) and isinstance(im.get("file_name"), str) else f
-                self.failures.append({"stem": str(name), "reason": str(e)})
-                continue
-            if _is_int(im.get("id")):
-                id_rows[im["id"]].append(i)
-            stem_rows[stem].append(i)
-            rows.append((i, stem, im["width"], im["height"], k))
-        bad: dict[int, str] = {}
-        for stem, where in stem_rows.items():
-            if len(where) > 1:
-                for i in where:
-                    bad[i] = f"{label}: images[{i}].file_name: stem {stem!r} is used by images{where}"
-        for iid, where in id_rows.items():
-            if len(where) > 1:
-                for i in where:
-                    bad.setdefault(i, f"{label}: images[{i}].id: duplicate image id {iid} (images{where})")
-        kept = []
-        for row in rows:
-            if row[0] in bad:
-                self.failures.append({"stem": row[1], "reason": bad[row[0]]})
-            else:
-                kept.append(row)
-        # a Dataset over the valid rows, so that masks and gt load with its methods and rules
-        ds = Dataset.__new__(Dataset)
-        ds.root = root
-        ds.annotations_path = root / ANNOTATIONS
-        ds.stems = [r[1] for r in kept]
-        ds.file_names = [images[r[0]]["file_name"] for r in kept]
-        ds.widths = np.array([r[2] for r in kept], np.int64)
-        ds.heights = np.array([r[3] for r in kept], np.int64)
-        masks, gts = _files_under(root / MASKS_DIR), _files_under(root / GT_DIR)
-        ds.has_mask = np.array([s + ".png" in masks for s in ds.stems], bool)
-        ds.has_gt = np.array([s + ".npz" in gts for s in ds.stems], bool)
-        self.ds = ds
-        self.K = [r[4] for r in kept]
-        self.rows = [r[0] for r in kept]
-
-
-def _read_mask(ds, i: int) -> tuple[np.ndarray, Literal["parts", "silhouette"]]:
-    """(H, W) uint8 label map and its kind, by the dataset reader (``Dataset.load_mask``)."""
-    return ds.load_mask(i)
-
-
-def resolve_fits_dir(fits_dir: str | Path) -> Path:
-    """The folder holding ``<stem>.npz``: ``FITS/fits`` if it exists, else ``FITS`` itself."""
-    p = Path(fits_dir)
-    if not p.is_dir():
-        raise DataFileNotFound(p, None, "fit directory not found")
-    return p / "fits" if (p / "fits").is_dir() else p
-
-
-def _read_summary(fits: Path) -> tuple[str | None, dict[str, dict[str, Any]]]:
-    from everybody.data import read_fits
-
-    if not (fits / "summary.json").is_file():
-        return None, {}
-    res = read_fits(fits, check_files=False)
-    return res.method, {it["stem"]: it for it in res.items}
-
-
-def _fit_setting(fits: Path, key: str) -> Any:
-    """One of the fits' settings (summary.json), or None when absent or unreadable."""
-    from everybody.data import read_fits
-
-    try:
-        return read_fits(fits, check_files=False).settings.get(key) if (fits / "summary.json").is_file() else None
-    except Exception:  # noqa: BLE001 - a summary that cannot be read is reported by _read_summary
-        return None
+def eval_view(root: Path) -> tuple[Dataset, list[dict[str, str]]]:
+    """The evaluation view of a dataset directory: a ``Dataset`` of the ``images`` entries that
+    pass the dataset reader's rules (``parse_image_entries``; masks and gt then load with its
+    rules), and ``{"stem", "reason"}`` for every entry that breaks one, a failure of that item,
+    not of the whole evaluation. Keypoint annotations are not needed and not read."""
+    label = str(root / ANNOTATIONS)
+    entries, failures = parse_image_entries(read_json(root / ANNOTATIONS, label), label)
+    return Dataset.from_images(root, entries), failures
 
 
 def check_output_path(path: str | Path, inputs: Sequence[str | Path]) -> Path:
     """Refuse an output file that is a directory, lies inside one of ``inputs`` (the dataset and
     fit directories) or cannot be written; raises ValueError naming it. Call before the work."""
-    import os
-
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"{p}: is a directory (expected a CSV file path)")
@@ -324,8 +226,6 @@ class _Models:
 
     def get(self, model_id: str, num_vertices: int) -> Any | None:
         if model_id not in self.cache:
-            from everybody.body import load_for_id
-
             try:
                 extra = {"model_path": self.smpl_path} if model_id.startswith("smpl") and self.smpl_path else {}
                 self.cache[model_id] = load_for_id(model_id, device=self.device, **extra)
@@ -410,8 +310,6 @@ def _eval_batch(
 
     with_mask = [i for i, it in enumerate(batch) if it.mask is not None]
     seg = _groups(with_mask, lambda i: (batch[i].fit.body_model, batch[i].fit.vertices.shape[0], batch[i].mask.shape))
-    if seg:
-        from everybody.render import hard_part_labels, project_perspective
     for (model_id, n, hw), idx in seg.items():
         model = models.get(model_id, n)
         if model is None:
@@ -419,7 +317,7 @@ def _eval_batch(
             continue
         verts = _stack([batch[i].fit.vertices for i in idx], device).to(model.faces.device, torch.float32)
         ks = _stack([cam(batch[i]) for i in idx], device).to(verts)
-        pix, depth = project_perspective(verts, ks)
+        pix, depth = project(verts, ks)
         pred = hard_part_labels(pix, depth, model.faces, model.face_parts, tuple(hw)).long()
         gt = torch.as_tensor(np.stack([batch[i].mask for i in idx]), device=pred.device).long()
         conf_fb = M.confusion_matrix((pred > 0).long(), (gt > 0).long(), num_classes=2)
@@ -494,18 +392,21 @@ def evaluate(
     gt_dir = Path(gt_dir)
     if not gt_dir.is_dir():
         raise DataFileNotFound(gt_dir, None, "dataset directory not found")
+    if not Path(fits_dir).is_dir():
+        raise DataFileNotFound(str(fits_dir), None, "fit directory not found")
     fits = resolve_fits_dir(fits_dir)
-    method, summary = _read_summary(fits)
-    smpl_path = smpl_path or _fit_setting(fits, "model_path")
+    results = read_fits(fits, check_files=False) if (fits / SUMMARY).is_file() else None
+    method = results.method if results is not None else None
+    summary = {it["stem"]: it for it in results.items} if results is not None else {}
+    smpl_path = smpl_path or (results.settings.get("model_path") if results is not None else None)
     dev = torch.device(device)
-    view = _EvalDataset(gt_dir)
-    ds = view.ds
+    ds, view_failures = eval_view(gt_dir)
     todo = [i for i in range(len(ds.stems)) if ds.has_gt[i] or ds.has_mask[i]]
-    if not todo and not view.failures:
+    if not todo and not view_failures:
         raise DataFileNotFound(gt_dir, None, "no gt/<stem>.npz or masks/<stem>.png for any image of annotations.json")
 
     state = _State()
-    state.failures.extend(view.failures)
+    state.failures.extend(view_failures)
     if not summary:
         state.warn(f"{fits / 'summary.json'}: missing or empty; failures come from missing fit files only")
     models = _Models(dev, state, smpl_path)
@@ -535,11 +436,11 @@ def evaluate(
             try:
                 fit = _read_record(fit_path)
                 gt = _read_record(ds.gt_path(i)) if ds.has_gt[i] else None
-                mask, kind = _read_mask(ds, i) if ds.has_mask[i] else (None, None)
+                mask, kind = ds.load_mask(i) if ds.has_mask[i] else (None, None)
             except DataError as e:
                 state.failures.append({"stem": stem, "reason": str(e)})
                 continue
-            batch.append(_Item(stem, gt, fit, mask, kind, view.K[i]))
+            batch.append(_Item(stem, gt, fit, mask, kind, ds.K[i] if ds.has_K[i] else None))
         if batch:
             saved = state.snapshot()
             try:
@@ -578,7 +479,7 @@ def evaluate(
     items = [{"stem": it["stem"], **{k: _none_if_nan(it.get(k, math.nan)) for k in keys}} for it in state.items]
     return {
         "n": len(items),
-        "n_gt": len(todo) + len(view.failures),
+        "n_gt": len(todo) + len(view_failures),
         "failures": state.failures,
         "mean": mean,
         "median": median,

@@ -1,10 +1,13 @@
-"""Fitting losses: robust keypoint reprojection (L_2D), the six-part shape loss (L_shape),
-parameter terms of the P-step. All return per-item values (B,) so batched fits stay independent.
+"""Fitting losses: robust keypoint reprojection (L_2D), the six-part shape loss (L_shape) and its
+targets, parameter terms of the P-step. All return per-item values (B,) so batched fits stay independent.
 """
 
 from __future__ import annotations
 
 import torch
+
+from everybody.body.parts import NUM_PARTS, SILHOUETTE
+from everybody.render import soft_iou_loss
 
 
 def gmof(residual_sq: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -32,9 +35,19 @@ def shape_loss(soft_masks: torch.Tensor, target: torch.Tensor, present: torch.Te
     soft_masks: (B, 6, H, W) rendered part probabilities; target: (B, 6, H, W) part masks, or
     (B, 1, H, W) for a silhouette-only annotation (one foreground IoU against the union).
     """
-    from everybody import render
+    return soft_iou_loss(soft_masks, target, present)
 
-    return render.soft_iou_loss(soft_masks, target, present)
+
+def part_targets(labels: torch.Tensor, dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, ...]:
+    """L_shape's targets from (B, H, W) label maps (0 background, 1..6 the parts, 255 a plain
+    silhouette; any other value, e.g. ``body.parts.UNKNOWN``, is neither part nor foreground).
+
+    Returns parts (B, 6, H, W) and fg (B, 1, H, W) in ``dtype``, 1 on the part / on the person,
+    and present (B, 6) bool, the parts the map shows at all.
+    """
+    parts = torch.stack([labels == p + 1 for p in range(NUM_PARTS)], 1).to(dtype)
+    fg = (((labels >= 1) & (labels <= NUM_PARTS)) | (labels == SILHOUETTE))[:, None].to(dtype)
+    return parts, fg, parts.flatten(2).amax(-1) > 0
 
 
 def camera_scale_positivity(scale: torch.Tensor) -> torch.Tensor:

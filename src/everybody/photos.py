@@ -255,7 +255,7 @@ def detect_photos(
 
 
 def _write_people(writer: Any, photo: Any, people: list[Person], stem: str, cfg: PhotoConfig, rec: dict) -> None:
-    from everybody.data.dataset import IMAGES_DIR
+    from everybody.data.layout import IMAGES_DIR
 
     H, W = photo.rgb.shape[:2]
     K, cam_src = _camera(photo, cfg)

@@ -22,7 +22,8 @@ from typing import Any
 
 import torch
 
-from everybody.fit.run import FitConfig, fit_dataset
+from everybody.fit.config import FitConfig
+from everybody.fit.run import fit_dataset
 from everybody.photos import PhotoConfig, detect_photos
 
 __all__ = ["fit_photos", "DATASET_SUBDIR"]

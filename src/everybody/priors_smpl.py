@@ -12,7 +12,7 @@
   ``encoder_net.*``), so a user's ``V02_05_epoch=*.ckpt`` (a PyTorch Lightning checkpoint: a
   ``state_dict`` with a ``vp_model.`` prefix) loads strictly. The decoder maps a 32-d latent
   to 21 body-joint rotations (SMPL joints 1..21, i.e. without root and hands) through the 6D
-  representation (same convention as SPIN). The paper's pose prior is the latent norm:
+  representation (SPIN's layout, ``everybody.rotations``). The paper's pose prior is the latent norm:
   L_theta = ||z||^2 with pose = decode(z).
 """
 
@@ -25,11 +25,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import roma
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from everybody.body.smpl import matrix_to_axis_angle, rot6d_to_matrix
+from everybody.rotations import rot6d_to_rotmat
+from everybody.safe_pickle import SafePickleModule, SafeUnpickler, Stub, safe_load_npz
 
 __all__ = [
     "PriorFileError",
@@ -39,8 +41,6 @@ __all__ = [
     "VPoserEncoder",
     "VPoserPrior",
     "load_vposer_state_dict",
-    "SafeUnpickler",
-    "safe_load_npz",
     "SMPL_POSE_PRIORS",
     "BodyPoseL2Prior",
     "VPoserPosePrior",
@@ -58,113 +58,7 @@ class PriorFileError(ValueError):
     """A prior file is missing, unreadable or does not have the expected layout."""
 
 
-# --------------------------------------------------------------------------------------------- pickles
-
-
-class _Stub:
-    """Inert stand-in for a class that is not allow-listed (never imported); keeps its pickled state."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        self.args, self.kwargs = args, kwargs
-
-    def __setstate__(self, state: Any) -> None:
-        self.state = state
-
-
-_SAFE_BUILTINS = {"dict", "list", "set", "frozenset", "tuple", "int", "float", "complex", "bool", "str",
-                  "bytes", "bytearray", "slice", "range", "object"}  # fmt: skip
-_SPARSE = {"csc_matrix", "csr_matrix", "coo_matrix", "bsr_matrix", "dia_matrix", "lil_matrix", "dok_matrix",
-           "csc_array", "csr_array", "coo_array"}  # fmt: skip
-
-
-def _allowed_global(module: str, name: str) -> bool:
-    """The allow-list: containers, numbers, numpy arrays / dtypes, torch tensors / storages."""
-    if module in ("builtins", "__builtin__"):
-        return name in _SAFE_BUILTINS
-    if module in ("collections",):
-        return name in ("OrderedDict", "defaultdict")
-    if module == "copyreg":
-        return name == "_reconstructor"
-    if module == "_codecs":
-        return name == "encode"
-    if module in ("numpy", "numpy.dtypes"):
-        return name in ("ndarray", "dtype") or name.endswith("DType")
-    if module in ("numpy.core.multiarray", "numpy._core.multiarray"):
-        return name in ("_reconstruct", "scalar")
-    if module == "torch._utils":
-        return name.startswith("_rebuild_")
-    if module == "torch":
-        return (
-            name in ("Size", "device")
-            or name.endswith("Storage")
-            or isinstance(getattr(torch, name, None), torch.dtype)
-        )
-    if module == "torch.nn.parameter":
-        return name == "Parameter"
-    return False
-
-
-class SafeUnpickler(pickle.Unpickler):
-    """The allow-list unpickler of every user file (SMPL models, GMM and VPoser priors).
-
-    Builds containers, numbers, strings, numpy arrays, torch tensors and scipy sparse matrices;
-    every other global (``os.system``, ``subprocess.Popen``, any class) is replaced by an inert
-    ``_Stub`` subclass and never imported, so a crafted file cannot run code. ``stand_ins``
-    maps module prefixes (e.g. ``"chumpy"``) to classes used instead of the pickled ones.
-    """
-
-    stand_ins: dict[str, type] = {}
-
-    def find_class(self, module: str, name: str) -> Any:
-        if module.startswith("numpy.core") and int(np.__version__.split(".")[0]) >= 2:
-            module = "numpy._core" + module[len("numpy.core") :]
-        for prefix, cls in self.stand_ins.items():
-            if module == prefix or module.startswith(prefix + "."):
-                return cls
-        if module.startswith("scipy.sparse") and name in _SPARSE:
-            import scipy.sparse
-
-            return getattr(scipy.sparse, name)
-        if _allowed_global(module, name):
-            return super().find_class(module, name)
-        return type(name, (_Stub,), {"__module__": f"stub.{module}"})
-
-
-_TolerantUnpickler = SafeUnpickler  # the name the GMM / VPoser loaders used
-
-
-def safe_load_npz(path: str | Path) -> dict[str, Any]:
-    """The arrays of an ``.npz`` without ``allow_pickle``; object arrays (e.g. a sparse matrix
-    saved by numpy) are rebuilt with ``SafeUnpickler`` instead of ``pickle``."""
-    import zipfile
-
-    out: dict[str, Any] = {}
-    with zipfile.ZipFile(path) as zf:
-        for member in zf.namelist():
-            if not member.endswith(".npy"):
-                continue
-            with zf.open(member) as fh:
-                version = np.lib.format.read_magic(fh)
-                shape, fortran, dtype = np.lib.format._read_array_header(fh, version)
-                if dtype.hasobject:
-                    arr = SafeUnpickler(fh, encoding="latin1").load()
-                    arr = np.asarray(arr) if not isinstance(arr, np.ndarray) else arr
-                else:
-                    count = int(np.prod(shape)) if shape else 1
-                    data = fh.read(count * dtype.itemsize)
-                    if len(data) != count * dtype.itemsize:
-                        raise ValueError(f"{member}: truncated array data")
-                    arr = np.frombuffer(data, dtype=dtype, count=count)
-                    arr = arr.reshape(shape, order="F" if fortran else "C").copy()
-            out[member[: -len(".npy")]] = arr
-    return out
-
-
-class _TolerantPickleModule:
-    """A ``pickle_module`` for ``torch.load`` built on ``_TolerantUnpickler``."""
-
-    Unpickler = _TolerantUnpickler
-    load = staticmethod(lambda fh, **kw: _TolerantUnpickler(fh, **kw).load())
+# --------------------------------------------------------------------------------------------- checkpoints
 
 
 def _load_checkpoint(path: Path) -> Any:
@@ -179,7 +73,7 @@ def _load_checkpoint(path: Path) -> Any:
             f"{path}: cannot read checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0]})"
         ) from exc
     try:
-        return torch.load(path, map_location="cpu", weights_only=False, pickle_module=_TolerantPickleModule)
+        return torch.load(path, map_location="cpu", weights_only=False, pickle_module=SafePickleModule)
     except Exception as exc:
         raise PriorFileError(
             f"{path}: cannot read checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0]})"
@@ -205,7 +99,13 @@ class GMMPosePrior(nn.Module):
         source: str = "gmm",
     ) -> None:
         super().__init__()
-        means, covars, weights = (np.asarray(a, dtype=np.float64) for a in (means, covars, weights))
+        arrays = {"means": means, "covars": covars, "weights": weights}
+        for key, value in arrays.items():
+            try:
+                arrays[key] = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise PriorFileError(f"{source}: key {key!r} is not a numeric array ({type(value).__name__})") from exc
+        means, covars, weights = arrays["means"], arrays["covars"], arrays["weights"]
         m = weights.shape[0] if weights.ndim == 1 else -1
         if means.ndim != 2 or means.shape[0] != m:
             raise PriorFileError(
@@ -246,10 +146,10 @@ class GMMPosePrior(nn.Module):
                 raw: Any = safe_load_npz(path)
             else:
                 with open(path, "rb") as fh:
-                    raw = _TolerantUnpickler(fh, encoding="latin1").load()
+                    raw = SafeUnpickler(fh, encoding="latin1").load()
         except Exception as exc:
             raise PriorFileError(f"{path}: cannot read GMM prior ({type(exc).__name__}: {exc})") from exc
-        if isinstance(raw, _Stub) and isinstance(getattr(raw, "state", None), dict):  # sklearn GMM object
+        if isinstance(raw, Stub) and isinstance(getattr(raw, "state", None), dict):  # sklearn GMM object
             raw = {k.rstrip("_"): v for k, v in raw.state.items()}
         if not isinstance(raw, dict):
             raise PriorFileError(
@@ -315,8 +215,8 @@ class VPoserDecoder(nn.Module):
     def forward(self, z: torch.Tensor) -> VPoserOutput:
         if z.ndim != 2 or z.shape[1] != self.latent_dim:
             raise ValueError(f"z: expected (B, {self.latent_dim}), got {tuple(z.shape)}")
-        rotmat = rot6d_to_matrix(self.decoder_net(z).reshape(z.shape[0], VPOSER_NUM_JOINTS, 6))
-        return VPoserOutput(rotmat=rotmat, pose=matrix_to_axis_angle(rotmat))
+        rotmat = rot6d_to_rotmat(self.decoder_net(z).reshape(z.shape[0], VPOSER_NUM_JOINTS, 6), layout="spin")
+        return VPoserOutput(rotmat=rotmat, pose=roma.rotmat_to_rotvec(rotmat))
 
 
 class _NormalHead(nn.Module):

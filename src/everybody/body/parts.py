@@ -4,6 +4,10 @@ Part ids used on meshes (``vertex_parts``, ``face_parts``) are 0..5; label maps
 (masks on disk, renderer output) use ``part id + 1`` with 0 for background.
 "Left" is the subject's left. Hands belong to the arms, feet to the legs and
 the neck to the head.
+
+Label values of a uint8 label map (FORMAT.md): ``BACKGROUND`` (0), parts 1..``NUM_PARTS``,
+``SILHOUETTE`` (255: the foreground of a silhouette mask, part unknown) and ``UNKNOWN`` (254:
+internal only, e.g. crop pixels outside the image; never written to disk).
 """
 
 from __future__ import annotations
@@ -11,7 +15,8 @@ from __future__ import annotations
 PART_NAMES: tuple[str, ...] = ("head", "torso", "left_arm", "right_arm", "left_leg", "right_leg")
 NUM_PARTS = 6
 BACKGROUND = 0
-SILHOUETTE_VALUE = 255
+SILHOUETTE = 255
+UNKNOWN = 254
 
 # Groups used by per-part PVE-T (FORMAT.md): part ids in each group.
 PART_GROUPS: dict[str, tuple[int, ...]] = {

@@ -5,13 +5,14 @@ left is +X. ``upright_orient`` (a rotation of pi about X) turns it into an uprig
 body facing an OpenCV camera (x right, y down, z forward).
 
 Parameters: ``pose`` (B, 24, 3) axis-angle in radians, global orientation first,
-joints in SMPL order (``SMPL_JOINT_NAMES``); ``shape`` (B, 10) betas.
+joints in SMPL order (``SMPL_JOINT_NAMES``); ``shape`` (B, 10) betas. Reading and validating
+the model file: ``everybody.body.smpl_file``.
 
 Forward pass (linear blend skinning, Loper et al. 2015)::
 
     v_shaped = v_template + shapedirs . betas               (rest mesh, "T-pose")
     J        = J_regressor . v_shaped                         (24 rest joints)
-    R_j      = Rodrigues(pose_j)
+    R_j      = Rodrigues(pose_j)                              (everybody.rotations, half-angle form)
     v_posed  = v_shaped + posedirs . vec(R_1..23 - I)         (pose blendshapes)
     G_j      = G_parent(j) . [R_j | J_j - J_parent(j)]        (kinematic chain)
     v        = sum_j w_vj (G_j . [v_posed - J_j])             (skinning)
@@ -33,33 +34,36 @@ rule (exact in the rest pose: joint rows are J_regressor rows).
 
 from __future__ import annotations
 
-import pickle
-import zipfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from everybody.body.base import BodyModel, BodyOutput, check_inputs
+from everybody.body.keypoints import COCO17_NAMES
 from everybody.body.parts import NUM_PARTS
+from everybody.body.smpl_file import (
+    NUM_BETAS,
+    NUM_POSE_BASIS,
+    NUM_SMPL_JOINTS,
+    SMPL_GENDERS,
+    SMPLFileError,
+    read_coco_regressor,
+    read_smpl_file,
+    resolve_model_path,
+)
+from everybody.rotations import axis_angle_to_rotmat
 
 __all__ = [
     "SMPL_JOINT_NAMES",
     "SMPL_PARENTS",
-    "COCO17_NAMES",
     "COCO_FACE_VERTEX_IDS",
     "COCO_BODY_SMPL_JOINTS",
     "SMPL_JOINT_TO_PART",
-    "SMPLFileError",
     "SMPLBody",
     "load_smpl",
-    "read_smpl_file",
-    "axis_angle_to_matrix",
-    "matrix_to_axis_angle",
-    "rot6d_to_matrix",
 ]
 
 SMPL_JOINT_NAMES: tuple[str, ...] = (
@@ -94,17 +98,9 @@ SMPL_PARENTS: tuple[int, ...] = (
     20,
     21,
 )
-NUM_SMPL_JOINTS = 24
-NUM_BETAS = 10
-NUM_POSE_BASIS = 9 * (NUM_SMPL_JOINTS - 1)  # 207
 SMPL_NUM_VERTICES = 6890
 DENSITY_KG_M3 = 985.0
 
-COCO17_NAMES: tuple[str, ...] = (
-    "nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_shoulder", "right_shoulder",
-    "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hip", "right_hip",
-    "left_knee", "right_knee", "left_ankle", "right_ankle",
-)  # fmt: skip
 # SMPL vertex ids of the face keypoints (smplx vertex_ids['smplh'], used by SPIN/VIBE).
 COCO_FACE_VERTEX_IDS: dict[str, int] = {
     "nose": 332,
@@ -122,245 +118,6 @@ COCO_BODY_SMPL_JOINTS: dict[str, int] = {
 # Part id (everybody.body.parts) of each SMPL joint's skinning region: neck/head -> head, collars and
 # spine -> torso, shoulder..hand -> arm of its side, hip..foot -> leg of its side.
 SMPL_JOINT_TO_PART: tuple[int, ...] = (1, 4, 5, 1, 4, 5, 1, 4, 5, 1, 4, 5, 0, 1, 1, 0, 2, 3, 2, 3, 2, 3, 2, 3)
-
-_GENDERS = ("neutral", "male", "female")
-_REQUIRED_KEYS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table", "f")
-
-
-class SMPLFileError(ValueError):
-    """A SMPL model file (or a companion regressor file) is missing, unreadable or malformed."""
-
-
-# --------------------------------------------------------------------------------------------- rotations
-
-
-def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
-    """(..., 3) axis-angle (radians) -> (..., 3, 3) rotation matrices (Rodrigues).
-
-    R = I + a K + b K^2 with K = [r]_x, a = sin(t)/t, b = (1 - cos t)/t^2, t = |r|; Taylor
-    series below t = 1e-3 keep the value and its gradient finite at the identity.
-    """
-    theta2 = (rotvec * rotvec).sum(-1)[..., None, None]
-    small = theta2 < 1e-6
-    safe2 = torch.where(small, torch.ones_like(theta2), theta2)
-    theta = safe2.sqrt()
-    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta2 / 24.0, 2.0 * torch.sin(0.5 * theta) ** 2 / safe2)
-    x, y, z = rotvec.unbind(-1)
-    o = torch.zeros_like(x)
-    k = torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=-1).reshape(*rotvec.shape[:-1], 3, 3)
-    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
-    return eye + a * k + b * (k @ k)
-
-
-def matrix_to_axis_angle(rotmat: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotation matrices -> (..., 3) axis-angle in radians (angle in [0, pi])."""
-    import roma
-
-    return roma.rotmat_to_rotvec(rotmat)
-
-
-def rot6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
-    """(..., 6) continuous 6D rotation (Zhou et al. 2019) -> (..., 3, 3).
-
-    Convention of SPIN's ``rot6d_to_rotmat`` and VPoser's ``ContinousRotReprDecoder``: the
-    6 numbers are a row-major (3, 2) matrix whose columns a1, a2 are Gram-Schmidt
-    orthonormalised into b1, b2; b3 = b1 x b2; the result has columns (b1, b2, b3).
-    """
-    m = x.reshape(*x.shape[:-1], 3, 2)
-    a1, a2 = m[..., 0], m[..., 1]
-    b1 = F.normalize(a1, dim=-1)
-    b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
-    b3 = torch.linalg.cross(b1, b2, dim=-1)
-    return torch.stack([b1, b2, b3], dim=-1)
-
-
-# --------------------------------------------------------------------------------------------- file I/O
-
-
-class _ChumpyStandIn:
-    """Inert stand-in for pickled ``chumpy`` objects: keeps the pickled state, exposes the array."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        self._state: Any = None
-
-    def __setstate__(self, state: Any) -> None:
-        self._state = state
-
-    def array(self) -> np.ndarray | None:
-        state = self._state
-        if isinstance(state, tuple) and len(state) == 2 and isinstance(state[1], dict):
-            state = state[1]  # (slotstate, dictstate) form
-        if isinstance(state, dict):
-            if "x" in state:
-                return _to_numpy(state["x"])
-            for value in state.values():
-                if isinstance(value, np.ndarray) and value.size > 1:
-                    return value
-        return None
-
-
-def _smpl_unpickler(fh, **kw) -> pickle.Unpickler:
-    """The shared allow-list unpickler (``everybody.priors_smpl.SafeUnpickler``) with ``chumpy.*``
-    mapped to an inert stand-in (chumpy is not needed); nothing a file names is ever executed."""
-    from everybody.priors_smpl import SafeUnpickler
-
-    class _SMPLUnpickler(SafeUnpickler):
-        stand_ins = {"chumpy": _ChumpyStandIn}
-
-    return _SMPLUnpickler(fh, **kw)
-
-
-def _to_numpy(value: Any) -> Any:
-    """Chumpy stand-ins, scipy sparse matrices and 0-d object arrays -> numpy arrays (others unchanged)."""
-    if isinstance(value, _ChumpyStandIn):
-        return value.array()
-    if isinstance(value, np.ndarray) and value.dtype == object and value.ndim == 0:
-        return _to_numpy(value.item())
-    if hasattr(value, "toarray") and hasattr(value, "nnz"):  # scipy sparse
-        return np.asarray(value.toarray())
-    return value
-
-
-def _resolve_model_path(model_path: str | Path, gender: str) -> Path:
-    path = Path(model_path).expanduser()
-    if path.is_dir():
-        stems = (f"SMPL_{gender.upper()}", f"smpl_{gender}", f"basicModel_{gender[0]}_lbs_10_207_0_v1.0.0")
-        if gender == "neutral":
-            stems += ("basicModel_neutral_lbs_10_207_0_v1.0.0",)
-        for folder in (path, path / "smpl"):
-            for stem in stems:
-                for ext in (".pkl", ".npz"):
-                    if (folder / f"{stem}{ext}").is_file():
-                        return folder / f"{stem}{ext}"
-        raise FileNotFoundError(
-            f"{path}: no SMPL model file for gender {gender!r} (looked for {stems[0]}.pkl/.npz)"
-        )
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: SMPL model file not found")
-    return path
-
-
-def read_smpl_file(path: str | Path) -> dict[str, np.ndarray]:
-    """Read and validate a SMPL model file; returns float64/int64 numpy arrays in canonical layouts.
-
-    Keys: v_template (N, 3), shapedirs (N, 3, K >= 10), posedirs (N, 3, 207) (a (207, 3N)
-    layout is converted), J_regressor (24, N) (sparse is densified), weights (N, 24),
-    kintree_table (2, 24), f (F, 3). Raises ``SMPLFileError`` naming the file and the key.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: SMPL model file not found")
-    try:
-        if path.suffix == ".npz":
-            from everybody.priors_smpl import safe_load_npz
-
-            raw: dict[str, Any] = safe_load_npz(path)  # object arrays via the allow-list unpickler
-        else:
-            with open(path, "rb") as fh:
-                raw = _smpl_unpickler(fh, encoding="latin1").load()
-    except (OSError, pickle.UnpicklingError, EOFError, ValueError, AttributeError, ImportError, KeyError,
-            TypeError, zipfile.BadZipFile) as exc:  # fmt: skip
-        raise SMPLFileError(f"{path}: cannot read SMPL model file ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(raw, dict):
-        raise SMPLFileError(f"{path}: expected a dict of SMPL arrays, got {type(raw).__name__}")
-
-    out: dict[str, np.ndarray] = {}
-    for key in _REQUIRED_KEYS:
-        if key not in raw:
-            raise SMPLFileError(f"{path}: missing key {key!r}")
-        value = _to_numpy(raw[key])
-        try:
-            arr = np.asarray(value)
-            if arr.dtype == object:
-                raise TypeError("object array")
-            arr = arr.astype(np.int64 if key in ("kintree_table", "f") else np.float64)
-        except (TypeError, ValueError) as exc:
-            raise SMPLFileError(
-                f"{path}: key {key!r} is not a numeric array ({type(value).__name__})"
-            ) from exc
-        out[key] = arr
-
-    def bad(key: str, expected: str) -> SMPLFileError:
-        return SMPLFileError(f"{path}: key {key!r} has shape {out[key].shape}, expected {expected}")
-
-    vt = out["v_template"]
-    if vt.ndim != 2 or vt.shape[1] != 3 or vt.shape[0] < 4:
-        raise bad("v_template", "(N, 3)")
-    n = vt.shape[0]
-    sd = out["shapedirs"]
-    if sd.ndim != 3 or sd.shape[:2] != (n, 3) or sd.shape[2] < NUM_BETAS:
-        raise bad("shapedirs", f"({n}, 3, >={NUM_BETAS})")
-    out["shapedirs"] = sd[:, :, :NUM_BETAS]
-    pd = out["posedirs"]
-    if pd.shape == (n, 3, NUM_POSE_BASIS):
-        pass
-    elif pd.shape == (NUM_POSE_BASIS, 3 * n):
-        out["posedirs"] = pd.reshape(NUM_POSE_BASIS, n, 3).transpose(1, 2, 0)
-    else:
-        raise bad("posedirs", f"({n}, 3, {NUM_POSE_BASIS}) or ({NUM_POSE_BASIS}, {3 * n})")
-    if out["J_regressor"].shape != (NUM_SMPL_JOINTS, n):
-        raise bad("J_regressor", f"({NUM_SMPL_JOINTS}, {n})")
-    if out["weights"].shape != (n, NUM_SMPL_JOINTS):
-        raise bad("weights", f"({n}, {NUM_SMPL_JOINTS})")
-    if out["kintree_table"].shape != (2, NUM_SMPL_JOINTS):
-        raise bad("kintree_table", f"(2, {NUM_SMPL_JOINTS})")
-    f = out["f"]
-    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] < 1:
-        raise bad("f", "(F, 3)")
-    if f.min() < 0 or f.max() >= n:
-        raise SMPLFileError(f"{path}: key 'f' has vertex indices outside [0, {n})")
-    for key in ("v_template", "shapedirs", "posedirs", "J_regressor", "weights"):
-        if not np.isfinite(out[key]).all():
-            raise SMPLFileError(f"{path}: key {key!r} has non-finite values")
-    out["parents"] = _parents_from_kintree(path, out["kintree_table"])
-    return out
-
-
-def _parents_from_kintree(path: Path, kintree: np.ndarray) -> np.ndarray:
-    """(24,) parent ids (-1 for the root) from SMPL's kintree_table (row 0 parents, row 1 joint ids)."""
-    ids = kintree[1]
-    if sorted(ids.tolist()) != list(range(NUM_SMPL_JOINTS)):
-        raise SMPLFileError(f"{path}: key 'kintree_table' row 1 is not a permutation of 0..23")
-    parents = np.empty(NUM_SMPL_JOINTS, dtype=np.int64)
-    parents[ids] = kintree[0]
-    root = int(ids[0])
-    parents[root] = -1  # stored as 2**32 - 1 in the official files
-    if root != 0 or any(not (0 <= parents[j] < j) for j in range(1, NUM_SMPL_JOINTS)):
-        raise SMPLFileError(
-            f"{path}: key 'kintree_table' is not a tree rooted at joint 0 with parents before children"
-        )
-    return parents
-
-
-def _read_coco_regressor(path: str | Path, num_vertices: int) -> np.ndarray:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: COCO regressor file not found")
-    try:
-        if path.suffix == ".npz":
-            with np.load(path, allow_pickle=False) as z:
-                if "coco_regressor" in z.files:
-                    key = "coco_regressor"
-                elif len(z.files) == 1:
-                    key = z.files[0]
-                else:
-                    raise SMPLFileError(
-                        f"{path}: expected one array or a 'coco_regressor' key, found {z.files}"
-                    )
-                arr = np.asarray(z[key], dtype=np.float64)
-        else:
-            arr = np.asarray(np.load(path, allow_pickle=False), dtype=np.float64)
-    except (OSError, ValueError) as exc:
-        raise SMPLFileError(f"{path}: cannot read COCO regressor ({exc})") from exc
-    if arr.shape != (len(COCO17_NAMES), num_vertices):
-        raise SMPLFileError(f"{path}: COCO regressor has shape {arr.shape}, expected (17, {num_vertices})")
-    if not np.isfinite(arr).all():
-        raise SMPLFileError(f"{path}: COCO regressor has non-finite values")
-    return arr
-
-
-# --------------------------------------------------------------------------------------------- model
 
 
 def _chain_levels(parents: np.ndarray) -> list[np.ndarray]:
@@ -484,7 +241,7 @@ class SMPLBody(BodyModel):
         n = self.v_template.shape[0]
         v_shaped = self.shaped(shape)
         j_rest = self.J_regressor @ v_shaped  # (B, 24, 3)
-        rot = axis_angle_to_matrix(pose)  # (B, 24, 3, 3)
+        rot = axis_angle_to_rotmat(pose, form="half_angle")  # (B, 24, 3, 3)
         eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
         pose_feature = (rot[:, 1:] - eye).reshape(b, NUM_POSE_BASIS)
         v_posed = v_shaped + (pose_feature @ self.posedirs).view(b, n, 3)
@@ -547,9 +304,9 @@ def load_smpl(
     required when the mesh is not SMPL's 6890-vertex topology.
     waist_loop: optional closed loop of vertex ids for ``anthropometry()['waist_m']``.
     """
-    if gender not in _GENDERS:
-        raise ValueError(f"gender: expected one of {_GENDERS}, got {gender!r}")
-    path = _resolve_model_path(model_path, gender)
+    if gender not in SMPL_GENDERS:
+        raise ValueError(f"gender: expected one of {SMPL_GENDERS}, got {gender!r}")
+    path = resolve_model_path(model_path, gender)
     data = read_smpl_file(path)
     n = data["v_template"].shape[0]
     reg: np.ndarray | None
@@ -560,7 +317,7 @@ def load_smpl(
         if reg.shape != (len(COCO17_NAMES), n):
             raise SMPLFileError(f"coco_regressor: shape {reg.shape}, expected (17, {n})")
     else:
-        reg = _read_coco_regressor(coco_regressor, n)
+        reg = read_coco_regressor(coco_regressor, n)
     model = SMPLBody(
         data, gender=gender, coco_regressor=reg, waist_loop=waist_loop, dtype=dtype, source=str(path)
     )

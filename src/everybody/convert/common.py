@@ -29,9 +29,10 @@ from typing import Any
 import numpy as np
 
 from everybody.body import keypoints as kp
-from everybody.data.dataset import DatasetWriter
 from everybody.data.errors import DataError, DataFileNotFound
+from everybody.data.writer import DatasetWriter
 from everybody.io_utils import atomic_write_json
+from everybody.safe_pickle import safe_load_npz
 
 __all__ = [
     "ConvertConfig",
@@ -168,8 +169,6 @@ class ItemSpec:
 
 def read_npz(path: Path) -> dict[str, Any]:
     """The arrays of an input ``.npz``; object arrays go through the allow-list unpickler."""
-    from everybody.priors_smpl import safe_load_npz
-
     if not path.is_file():
         raise DataFileNotFound(str(path), None, "file not found")
     try:

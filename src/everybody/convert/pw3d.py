@@ -1,7 +1,7 @@
 """3DPW (von Marcard et al. 2018; layout of its README and of SPIN's ``datasets/preprocess/pw3d.py``).
 
 ROOT/sequenceFiles/{train,validation,test}/<sequence>.pkl: Python-2 pickles (read with the
-project's allow-list ``SafeUnpickler``, encoding latin1), one dict per sequence of F frames and
+project's allow-list ``everybody.safe_pickle.SafeUnpickler``, encoding latin1), one dict per sequence of F frames and
 P people: ``sequence`` str; ``genders`` P x 'm'/'f'; ``poses`` P x (F, 72) SMPL axis-angle in
 the world frame; ``betas`` P x (>=10,); ``trans`` P x (F, 3) metres, world; ``cam_poses``
 (F, 4, 4) world -> camera extrinsics; ``cam_intrinsics`` (3, 3); ``poses2d`` P x (F, 3, 18)
@@ -37,6 +37,7 @@ from everybody.convert.common import (
     require,
     run_items,
 )
+from everybody.safe_pickle import SafeUnpickler
 
 SPLITS = ("train", "validation", "test")
 KEYS = (
@@ -54,8 +55,6 @@ KEYS = (
 
 def read_sequence(path: Path) -> dict[str, Any]:
     """One 3DPW sequence pickle through ``SafeUnpickler`` (no code runs; unknown classes are stubs)."""
-    from everybody.priors_smpl import SafeUnpickler
-
     try:
         with open(path, "rb") as fh:
             data = SafeUnpickler(fh, encoding="latin1").load()

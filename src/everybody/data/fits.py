@@ -11,6 +11,7 @@ reads and checks it.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -19,22 +20,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from everybody.data.dataset import _check_stem, _read_json, gt_arrays, read_gt
 from everybody.data.errors import DataError, DataFileNotFound
+from everybody.data.layout import FITS_DIR, SUMMARY, check_stem, read_json, resolve_fits_dir
+from everybody.data.records import gt_arrays, read_gt
 from everybody.io_utils import atomic_write_json, json_dumps, save_npz_atomic
 
-__all__ = ["FitWriter", "FitResults", "read_fits", "FITS_DIR", "SUMMARY"]
+__all__ = ["FitWriter", "FitResults", "read_fits", "STATUSES"]
 
-FITS_DIR = "fits"
-SUMMARY = "summary.json"
 STATUSES = ("ok", "failed", "implausible")
 LOCK = ".lock"
 
 
 def _json_ready(value: Any, file: str, field_name: str) -> Any:
     """JSON-normalised copy (dict keys str, tuples -> lists); raises DataError if not serialisable."""
-    import json
-
     try:
         return json.loads(json_dumps(value))
     except (TypeError, ValueError) as e:
@@ -50,13 +48,6 @@ def _clean_losses(losses: Mapping[str, Any] | None, file: str, stem: str) -> dic
             raise DataError(file, f"items[{stem!r}].losses.{k}", f"expected a number, got {v!r}")
         out[str(k)] = float(v) if math.isfinite(v) else None  # JSON has no NaN / inf
     return out
-
-
-def _fits_dir(path: Path) -> Path:
-    """Accept the fit directory or its ``fits/`` subfolder."""
-    if (path / FITS_DIR / SUMMARY).exists() or not (path / SUMMARY).exists():
-        return path / FITS_DIR
-    return path
 
 
 class FitWriter:
@@ -205,7 +196,7 @@ class FitWriter:
         """Save one fit (arrays numpy or torch, metres, camera frame; see ``write_gt``). With
         ``implausible`` (the reason) the npz is written but the entry's status is "implausible"."""
         self._check_open()
-        _check_stem(stem, self._label, "stem")
+        check_stem(stem, self._label, "stem")
         path = self.npz_path(stem)
         arrays = gt_arrays(
             joints3d, vertices, rest_vertices, body_model, params, K, anthropometry, extra, file=str(path)
@@ -230,7 +221,7 @@ class FitWriter:
     ) -> None:
         """Record a failed item with a one-line error (an exception becomes "Type: message")."""
         self._check_open()
-        _check_stem(stem, self._label, "stem")
+        check_stem(stem, self._label, "stem")
         msg = f"{type(error).__name__}: {error}" if isinstance(error, BaseException) else str(error)
         msg = " ".join(msg.split()) or "unknown error"
         self.npz_path(stem).unlink(missing_ok=True)
@@ -330,17 +321,18 @@ class FitResults:
 
 
 def read_fits(path: str | os.PathLike[str], check_files: bool = True) -> FitResults:
-    """Read a fit directory (the directory holding ``fits/`` or the ``fits/`` folder itself).
+    """Read a fit directory: the directory holding ``fits/`` or the folder of the npz files itself
+    (``everybody.data.layout.resolve_fits_dir``).
 
     Validates summary.json (``method`` str, ``items[].stem`` unique str, ``items[].status`` "ok",
     "failed" or "implausible"); with check_files, every "ok" item's npz must exist.
     """
-    d = _fits_dir(Path(path))
+    d = resolve_fits_dir(path)
     spath = d / SUMMARY
     label = str(spath)
     if not spath.exists():
         raise DataFileNotFound(label, None, "fit summary not found")
-    obj = _read_json(spath, label)
+    obj = read_json(spath, label)
     if not isinstance(obj, dict):
         raise DataError(label, None, f"expected a JSON object, got {type(obj).__name__}")
     for key in ("method", "items"):
@@ -363,7 +355,7 @@ def read_fits(path: str | os.PathLike[str], check_files: bool = True) -> FitResu
             if key not in it:
                 raise DataError(label, f"{f}.{key}", "missing")
         stem = it["stem"]
-        _check_stem(stem, label, f"{f}.stem")
+        check_stem(stem, label, f"{f}.stem")
         if stem in seen:
             raise DataError(label, f"{f}.stem", f"duplicate stem {stem!r}")
         seen.add(stem)

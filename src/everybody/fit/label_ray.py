@@ -49,6 +49,17 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
+from everybody import regressor as reg
+from everybody.data import DataError, Dataset, FitWriter
+from everybody.data.layout import ANNOTATIONS
+from everybody.fit.checks import check_item_inputs
+from everybody.fit.config import FitConfig, validate_config
+from everybody.fit.run import BatchRun, item_fingerprint, json_hash, load_chunk, regressor_hash
+from everybody.fit.setup import FitModels, fit_objective, load_body_and_priors
+from everybody.threads import available_cpus, configure_threads
+
 __all__ = [
     "DISTRIBUTED_HINT",
     "INSTALL_HINT",
@@ -201,24 +212,18 @@ def _worker_state(job: ShardJob) -> tuple[Any, ...]:
         _WORKER.clear()  # one pool and one setting at a time per worker process
         import ray
 
-        import everybody as eb
-        from everybody.data import Dataset
-        from everybody.fit.objective import Objective
-
         cfg = job.cfg
         ds = Dataset(job.pool_dir)
         net = ray.get(job.net[0]).to("cpu").eval()
-        body = eb.body.load("anny", topology=cfg.loss_topology, device="cpu")
-        state = _WORKER[key] = (ds, net, body, body.full(), Objective(body, cfg.weights, cfg.render))
+        body, full, pose_prior, shape_prior = load_body_and_priors(cfg, "cpu")
+        objective = fit_objective(FitModels(body, full, pose_prior, shape_prior, net), cfg)
+        state = _WORKER[key] = (ds, net, body, full, objective)
     return state
 
 
 def fit_shard(job: ShardJob) -> ShardResult:
     """Fit one shard exactly as ``fit_dataset`` fits one batch; runs inside a Ray task (or anywhere
     Ray's object store is reachable). Never raises for a bad item: it becomes a "fail" record."""
-    from everybody.fit.run import _load_chunk, _Run, check_item_inputs
-    from everybody.threads import configure_threads
-
     configure_threads(job.threads)
     started, t0 = time.time(), time.perf_counter()
     ds, net, body, full, objective = _worker_state(job)
@@ -238,9 +243,9 @@ def fit_shard(job: ShardJob) -> ShardResult:
             good.append(i)
         except ValueError as e:
             rec.fail(stem, e, 0.0, fingerprint=fp)
-    good, batch = _load_chunk(ds, good, rec, prints)
+    good, batch = load_chunk(ds, good, rec, prints)
     if good:
-        run = _Run(ds, rec, net, body, full, objective, job.cfg, "cpu", prints, False, Path(job.pool_dir))
+        run = BatchRun(ds, rec, net, body, full, objective, job.cfg, "cpu", prints, False, Path(job.pool_dir))
         run.fit_isolated(good, batch)
     return ShardResult(rec.records, time.perf_counter() - t0, setup, started, os.getpid(), host)
 
@@ -284,8 +289,6 @@ class _Stats:
 
 
 def _pool_stamp(pool_dir: Path) -> str:
-    from everybody.data.dataset import ANNOTATIONS
-
     st = (pool_dir / ANNOTATIONS).stat()
     return f"{st.st_size}:{st.st_mtime_ns}"
 
@@ -298,8 +301,6 @@ def _ray_session(rc: RayConfig, stats: _Stats) -> Iterator[Any]:
         stats.address = "existing session"
         yield ray
         return
-    from everybody.threads import available_cpus
-
     t = rc.threads_per_worker
     env = {"OMP_NUM_THREADS": str(t), "MKL_NUM_THREADS": str(t), "EVERYBODY_THREADS": str(t),
            "OMP_WAIT_POLICY": "PASSIVE"}  # fmt: skip
@@ -362,10 +363,6 @@ def fit_pool_ray(
 
     ``limit``: the first ``limit`` items only. Raises MissingRay without Ray, LabelEngineError when
     Ray cannot start or its cluster dies, DataError / ValueError as ``fit_dataset`` does."""
-    from everybody import regressor as reg
-    from everybody.data import Dataset, FitWriter
-    from everybody.fit.run import FitConfig, _json_hash, item_fingerprint, regressor_hash, validate_config
-
     cfg = cfg or FitConfig()
     validate_config(cfg)
     rc = ray_cfg or RayConfig()
@@ -382,7 +379,7 @@ def fit_pool_ray(
     net = (regressor or reg.load_default()).to("cpu").eval()
     settings = asdict(cfg)
     limits = settings.pop("plausibility")  # the same settings and hash as fit_dataset: either resumes the other
-    settings_hash = _json_hash({"settings": settings, "plausibility": limits, "regressor": regressor_hash(net)})
+    settings_hash = json_hash({"settings": settings, "plausibility": limits, "regressor": regressor_hash(net)})
     stats = _Stats(threads_per_worker=rc.threads_per_worker)
     writer = FitWriter(out_dir, method=cfg.method, settings=settings, flush_every=2**62, dataset=str(pool))
     try:
@@ -413,7 +410,6 @@ def fit_pool_ray(
 def _run_shards(ray: Any, shards: list[_Shard], writer: Any, net: Any, cfg: Any, settings_hash: str, pool: Path,
                 rc: RayConfig, stats: _Stats, progress: bool) -> None:  # fmt: skip
     """Submit the shards (a bounded queue), commit each result as it arrives, one progress bar."""
-    from tqdm import tqdm
 
     crash = (ray.exceptions.WorkerCrashedError, ray.exceptions.OutOfMemoryError, ray.exceptions.NodeDiedError,
              ray.exceptions.ObjectLostError)  # fmt: skip
@@ -494,8 +490,6 @@ def _fail_all(writer: Any, sh: _Shard, msg: str) -> int:
 def _commit(writer: Any, sh: _Shard, res: ShardResult) -> int:
     """Replay a shard's records on the FitWriter (npz atomically, then the entry); returns the
     number of items that ended "failed". Records of stems outside the shard are ignored."""
-    from everybody.data import DataError
-
     prints = {stem: fp for _, stem, fp in sh.items}
     final: dict[str, str] = {}
     for kind, stem, kw in res.records:

@@ -38,7 +38,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from everybody.fit.run import FitConfig, fit_dataset
+from everybody.data import DataError, Dataset, DatasetWriter, read_fits
+from everybody.data.layout import read_json
+from everybody.fit.config import FitConfig
+from everybody.fit.label_ray import fit_pool_ray
+from everybody.fit.run import fit_dataset
+from everybody.io_utils import atomic_write_json, json_dumps, save_npz_atomic
 
 __all__ = ["LABELS", "labeled_dataset", "label_pool", "parse_label_rule", "read_label_losses", "keep_labels",
            "filter_label_items"]  # fmt: skip
@@ -61,8 +66,6 @@ def _label_losses(losses: dict[str, Any], w_kp: float, w_shape: float) -> dict[s
 
 def _write_label_npz(fit_npz: Path, out: Path, losses: dict[str, Any]) -> None:
     """The fit's npz plus ``label_losses`` (JSON text), written atomically; never unpickles."""
-    from everybody.io_utils import json_dumps, save_npz_atomic
-
     with np.load(fit_npz, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files if k != "label_losses"}
     arrays["label_losses"] = np.array(json_dumps(losses).strip())
@@ -75,9 +78,6 @@ def labeled_dataset(pool_dir: str | Path, fits_dir: str | Path, out_dir: str | P
     summary (module notes). Resumable: items already in ``out_dir`` are kept, their gt rewritten
     only when the fit is newer; items whose fit is no longer "ok" are removed. ``run``: figures of
     the fitting run, recorded as ``run``."""
-    from everybody.data import Dataset, DatasetWriter, read_fits
-    from everybody.io_utils import atomic_write_json
-
     pool = Dataset(pool_dir)
     fits = read_fits(fits_dir)
     entries = {it["stem"]: it for it in fits.items}
@@ -161,8 +161,6 @@ def label_pool(pool_dir: str | Path, out_dir: str | Path, cfg: FitConfig | None 
         fit_dataset(pool_dir, out / "fits", cfg or FitConfig(), **fit_kwargs)
         run: dict[str, Any] = {"engine": "single process"}
     else:
-        from everybody.fit.label_ray import fit_pool_ray
-
         run = fit_pool_ray(pool_dir, out / "fits", cfg or FitConfig(), ray, **fit_kwargs)["ray"]
     run["fit_wall_s"] = time.perf_counter() - t0
     return labeled_dataset(pool_dir, out / "fits", out / "dataset", run=run)
@@ -195,13 +193,10 @@ def parse_label_rule(rule: float | str) -> tuple[str, float]:
 def read_label_losses(dataset_dir: str | Path) -> dict[str, float | None] | None:
     """stem -> label_loss from ``DATASET/labels.json`` (None for a dataset without one); raises
     DataError naming the file and field when it is malformed or predates the per-item losses."""
-    from everybody.data import DataError
-    from everybody.data.dataset import _read_json
-
     path = Path(dataset_dir) / LABELS
     if not path.is_file():
         return None
-    obj = _read_json(path, str(path))
+    obj = read_json(path, str(path))
     if not isinstance(obj, dict) or not isinstance(obj.get("items"), list):
         raise DataError(str(path), "items", "missing (made by an older everybody label: rerun it to record the losses)")
     out: dict[str, float | None] = {}

@@ -14,8 +14,9 @@ import torch
 
 from everybody import losses
 from everybody.body.base import BodyModel
-from everybody.camera import project_camera_points
+from everybody.camera import project
 from everybody.priors import AnnyPosePrior, AnnyShapePrior
+from everybody.render import SoftRenderConfig, soft_part_masks
 
 UPRIGHT_TOLERANCE = math.radians(10.0)
 # Limb joints (Anny's and SMPL's names) and the COCO-17 keypoints below them in their chain.
@@ -113,11 +114,13 @@ class LossWeights:
 
 @dataclass
 class RenderSettings:
-    """Soft-renderer settings for L_shape (crop resolution is in ``Targets``)."""
+    """How L_shape renders (the crop resolution is in ``Targets``): ``soft`` the soft rasteriser's
+    settings (``render.SoftRenderConfig``: blur sigma, depth temperature gamma, ...; the fit's
+    presets narrow the blur, ``fit.config.PRESETS``); ``surface_offsets``: render a decimated
+    loss mesh moved onto the full surface (``BodyModel.render_vertices``)."""
 
-    sigma: float = 0.05  # px^2, SoftRas blur (a wider one biases L_shape to thin bodies, README)
-    gamma: float = 1e-2  # depth softmax temperature
-    surface_offsets: bool = True  # render a decimated loss mesh moved onto the full surface
+    soft: SoftRenderConfig = field(default_factory=SoftRenderConfig)
+    surface_offsets: bool = True
 
 
 @dataclass
@@ -126,7 +129,9 @@ class Objective:
 
     ``pose_prior`` ((B, J, 3) pose -> (B,)) and ``shape_prior`` ((B, S) shape -> (B,), with a
     ``mean`` (S',) buffer of its mean shape) are injected for the body model in use; None gives
-    Anny's (``AnnyPosePrior``, ``AnnyShapePrior``). SMPL's are in ``everybody.priors_smpl``.
+    Anny's (``AnnyPosePrior``, ``AnnyShapePrior``). SMPL's are in ``everybody.priors_smpl``;
+    ``fit.setup.load_fit_models`` loads the body and priors a ``FitConfig`` names. ``weights`` and
+    ``render`` default to the dataclasses' own defaults; a fit takes them from its ``FitConfig``.
     """
 
     body: BodyModel
@@ -151,10 +156,8 @@ class Objective:
         use_shape_loss: bool,
     ) -> dict[str, torch.Tensor]:
         """Per-item (B,) unweighted terms: keypoints, pose_prior, shape_prior [, shape]."""
-        from everybody import render
-
         out = self.body(pose, shape, transl)
-        pix = project_camera_points(out.joints, targets.K)
+        pix, _ = project(out.joints, targets.K)
         terms = {
             "keypoints": losses.keypoint_loss(pix, targets.keypoints, self.kp_sigma),
             "pose_prior": self.pose_prior(pose),
@@ -163,12 +166,10 @@ class Objective:
         terms.update(self._unseen_priors(out.joints, pose, shape, targets))
         if use_shape_loss and targets.masks is not None:
             verts = self.body.render_vertices(out.vertices) if self.render.surface_offsets else out.vertices
-            vpix, vdepth = render.project_perspective(verts, targets.K_crop)
+            vpix, vdepth = project(verts, targets.K_crop)
             size = targets.masks.shape[-2:]
-            soft = render.soft_part_masks(
-                vpix, vdepth, self.body.faces, self.body.face_parts, tuple(size),
-                sigma=self.render.sigma, gamma=self.render.gamma,
-            )  # fmt: skip
+            soft = soft_part_masks(vpix, vdepth, self.body.faces, self.body.face_parts, tuple(size),
+                                   config=self.render.soft)  # fmt: skip
             if targets.valid is not None:
                 soft = soft * targets.valid
             present = targets.present if targets.masks.shape[1] == 6 else None

@@ -11,8 +11,9 @@ from dataclasses import dataclass
 
 import torch
 
+from everybody.body.base import BodyModel
 from everybody.fit.objective import Objective, Targets
-from everybody.losses import rotation_distance_sq
+from everybody.fit.theta import Theta
 
 
 @dataclass
@@ -24,26 +25,6 @@ class QStepConfig:
     # Per-group step scale: transl moves in metres, the rest in radians / phenotype units.
     transl_lr_scale: float = 1.0
     shape_lr_scale: float = 1.0
-
-
-@dataclass
-class Theta:
-    """Mesh parameters of a batch: pose (B, J, 3) axis-angle, shape (B, S), transl (B, 3) metres."""
-
-    pose: torch.Tensor
-    shape: torch.Tensor
-    transl: torch.Tensor
-
-    def detach(self) -> Theta:
-        return Theta(self.pose.detach(), self.shape.detach(), self.transl.detach())
-
-
-def theta_distance(a: Theta, b: Theta) -> torch.Tensor:
-    """||Theta_a - Theta_b||^2 per item (B,): rotation matrices, phenotypes, translation."""
-    import roma
-
-    rot = rotation_distance_sq(roma.rotvec_to_rotmat(a.pose), roma.rotvec_to_rotmat(b.pose))
-    return rot + (a.shape - b.shape).square().sum(-1) + (a.transl - b.transl).square().sum(-1)
 
 
 def q_step(
@@ -86,7 +67,7 @@ class SMPLifyConfig:
     assumed_height_m: float = 1.7
 
 
-def initial_theta(body, targets: Targets) -> Theta:
+def initial_theta(body: BodyModel, targets: Targets) -> Theta:
     """Mean body, upright and facing the camera, at the depth where its height matches the box."""
     b = targets.batch_size
     pose = body.zero_pose(b)

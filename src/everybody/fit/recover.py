@@ -33,9 +33,10 @@ from dataclasses import dataclass, replace
 import roma
 import torch
 
-from everybody.camera import project_camera_points
+from everybody.camera import project
 from everybody.fit.objective import Objective, Targets
-from everybody.fit.qstep import QStepConfig, Theta, q_step
+from everybody.fit.qstep import QStepConfig, q_step
+from everybody.fit.theta import Theta
 
 STARTS: tuple[str, ...] = ("flip", "mirror", "reset", "stay")
 
@@ -59,7 +60,7 @@ class RecoveryConfig:
 def keypoint_residual(joints: torch.Tensor, targets: Targets) -> torch.Tensor:
     """(B,) mean 2D distance of the projected joints (B, 17, 3, camera frame) to the labelled
     keypoints, as a fraction of the crop box side; 0 where no keypoint is labelled."""
-    pix = project_camera_points(joints, targets.K)
+    pix, _ = project(joints, targets.K)
     w = (targets.keypoints[..., 2] > 0).to(pix.dtype)
     err = (pix - targets.keypoints[..., :2]).norm(dim=-1)
     err = torch.where(w > 0, err, torch.zeros_like(err))

@@ -18,14 +18,18 @@ they are passed in):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 
+from everybody import body as bodies
+from everybody import regressor as reg
 from everybody.body.base import BodyModel
-
-if TYPE_CHECKING:
-    from everybody.fit.run import FitConfig
+from everybody.fit.config import FitConfig
+from everybody.fit.objective import Objective
+from everybody.priors import AnnyPosePrior, AnnyShapePrior
+from everybody.priors_smpl import BetasPrior, load_smpl_pose_prior
+from everybody.regressor.spin_adapter import SpinRegressor, load_spin_regressor
+from everybody.regressor.spin_hmr import SpinHMR
 
 BODY_MODELS: tuple[str, ...] = ("anny", "smpl")
 POSE_PRIORS: tuple[str, ...] = ("auto", "anny", "l2", "vposer", "gmm")
@@ -69,13 +73,9 @@ def check_models_config(cfg: FitConfig) -> None:
 def load_regressor(cfg: FitConfig, device: str = "cpu") -> torch.nn.Module:
     """The base network the config names: SMPL -> the SPIN-layout ``checkpoint``; Anny -> the shipped
     regressor (or ``checkpoint``, a project regressor checkpoint)."""
-    from everybody import regressor as reg
-
     if cfg.body_model == "smpl":
         if cfg.checkpoint is None:
             raise ValueError("body_model 'smpl': needs checkpoint, a SPIN-layout network (--checkpoint SPIN.pt)")
-        from everybody.regressor.spin_adapter import load_spin_regressor
-
         return load_spin_regressor(cfg.checkpoint, device=device)
     return reg.load(cfg.checkpoint, device=device) if cfg.checkpoint else reg.load_default(device=device)
 
@@ -83,17 +83,11 @@ def load_regressor(cfg: FitConfig, device: str = "cpu") -> torch.nn.Module:
 def load_body_and_priors(cfg: FitConfig, device: str = "cpu") -> tuple[BodyModel, BodyModel, torch.nn.Module,
                                                                        torch.nn.Module]:  # fmt: skip
     """(body, full body, pose prior, shape prior) of ``cfg.body_model`` (module docstring)."""
-    import everybody as eb
-
     check_models_config(cfg)
     if cfg.body_model == "anny":
-        from everybody.priors import AnnyPosePrior, AnnyShapePrior
-
-        body = eb.body.load("anny", topology=cfg.loss_topology, device=device)
+        body = bodies.load("anny", topology=cfg.loss_topology, device=device)
         return body, body.full(), AnnyPosePrior().to(device), AnnyShapePrior().to(device)
-    from everybody.priors_smpl import BetasPrior, load_smpl_pose_prior
-
-    body = eb.body.load("smpl", model_path=cfg.model_path, gender=cfg.gender, device=device)
+    body = bodies.load("smpl", model_path=cfg.model_path, gender=cfg.gender, device=device)
     kind = "l2" if cfg.pose_prior == "auto" else cfg.pose_prior
     path = cfg.vposer_path if kind == "vposer" else cfg.gmm_path if kind == "gmm" else None
     pose_prior = load_smpl_pose_prior(kind, path).to(device)
@@ -110,7 +104,9 @@ def load_fit_models(cfg: FitConfig, device: str = "cpu", regressor: torch.nn.Mod
 
 def as_fit_network(net: torch.nn.Module) -> torch.nn.Module:
     """``net`` behind the fitting core's interface: a bare ``SpinHMR`` is wrapped in ``SpinRegressor``."""
-    from everybody.regressor.spin_adapter import SpinRegressor
-    from everybody.regressor.spin_hmr import SpinHMR
-
     return SpinRegressor(net) if isinstance(net, SpinHMR) else net
+
+
+def fit_objective(models: FitModels, cfg: FitConfig) -> Objective:
+    """The objective of a fit: ``models``' body and priors (injected), ``cfg``'s weights and rendering."""
+    return Objective(models.body, cfg.weights, cfg.render, pose_prior=models.pose_prior, shape_prior=models.shape_prior)

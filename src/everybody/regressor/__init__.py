@@ -4,17 +4,19 @@
 >>> reg = regressor.load_default(device="cpu")                 # eval mode, trained on the synthetic `train` split
 >>> boxes = regressor.crop_boxes(bbox_xywh, margin=reg.config.box_margin)            # (B, 3) (cx, cy, size)
 >>> x = regressor.encode_proxy(keypoints, labels, boxes, reg.config.crop_size, reg.config.heatmap_sigma)
->>> pred = reg(x)                    # pose6d (B,22,6), pose (B,22,3), rotmat, shape (B,6), cam (B,3)
->>> transl = regressor.cam_to_translation(pred["cam"], boxes, K, reg.config.crop_size)   # (B, 3) metres
+>>> pred = reg(x)                    # RegressorOutput: pose6d (B,22,6), pose (B,22,3), rotmat, shape (B,6), cam (B,3)
+>>> transl = regressor.cam_to_translation(pred.cam, boxes, K, reg.config.crop_size)   # (B, 3) metres
 
 Conventions (weak camera, crops, proxy channels) are documented in ``regressor.proxy``; the network
-in ``regressor.model``; training in ``regressor.train``. OMR's P-step fine-tunes per-sample weight
-copies of ``reg`` with ``torch.func.vmap(functional_call(...))`` in eval mode.
+in ``regressor.model``; training in ``regressor.train_loop`` (with ``train_config``, ``train_data``
+and ``train_losses``). OMR's P-step fine-tunes per-sample weight copies of ``reg`` with
+``torch.func.vmap(functional_call(...))`` in eval mode.
 """
 
 from __future__ import annotations
 
 from everybody.regressor.model import Regressor, RegressorConfig, default_checkpoint_path, load, load_default
+from everybody.regressor.output import RegressorOutput
 from everybody.regressor.proxy import (
     NUM_HEATMAPS,
     NUM_MASK_CHANNELS,
@@ -26,29 +28,20 @@ from everybody.regressor.proxy import (
     encode_proxy,
     translation_to_cam,
 )
-from everybody.regressor.rotations import (
-    axis_angle_to_rot6d,
-    axis_angle_to_rotmat,
-    rot6d_to_axis_angle,
-    rot6d_to_rotmat,
-    rotmat_to_axis_angle,
-    rotmat_to_rot6d,
-)
-
-# Bound after the submodule import, so ``regressor.train`` is the function (the module stays
-# reachable as ``everybody.regressor.train`` in sys.modules / ``importlib.import_module``).
-from everybody.regressor.train import LossWeights, TrainConfig, evaluate, export_checkpoint, train  # noqa: E402
+from everybody.regressor.train_config import TrainConfig, TrainLossWeights
+from everybody.regressor.train_loop import evaluate_regressor, export_checkpoint, train
 
 __all__ = [
     "Regressor",
     "RegressorConfig",
+    "RegressorOutput",
     "TrainConfig",
-    "LossWeights",
+    "TrainLossWeights",
     "load",
     "load_default",
     "default_checkpoint_path",
     "train",
-    "evaluate",
+    "evaluate_regressor",
     "export_checkpoint",
     "crop_boxes",
     "crop_labels",
@@ -59,10 +52,4 @@ __all__ = [
     "NUM_HEATMAPS",
     "NUM_MASK_CHANNELS",
     "PROXY_CHANNELS",
-    "rot6d_to_rotmat",
-    "rotmat_to_rot6d",
-    "axis_angle_to_rotmat",
-    "rotmat_to_axis_angle",
-    "rot6d_to_axis_angle",
-    "axis_angle_to_rot6d",
 ]

@@ -1,9 +1,9 @@
 """The regressor Phi: a small ResNet-like backbone on the proxy input + an HMR iterative error-feedback head.
 
 Input: (B, C, S, S) proxy from ``encode_proxy`` (C = 24, or 27 with ``use_rgb``; S = ``crop_size``).
-Output (``Regressor.forward``), all in the crop's camera frame (OpenCV: x right, y down, z forward):
+Output (``Regressor.forward``, a ``RegressorOutput``), all in the crop's camera frame (OpenCV: x right, y down, z forward):
 
-* ``pose6d`` (B, 22, 6): 6D rotations (first two columns, ``rotations``) of the body model's 22 joints,
+* ``pose6d`` (B, 22, 6): 6D rotations (first two columns, ``everybody.rotations``' "columns" layout) of the body model's 22 joints,
   global orientation first, in the body model's own parameterisation (Anny: local-ref deltas).
 * ``pose`` (B, 22, 3): the same as axis-angle; ``rotmat`` (B, 22, 3, 3).
 * ``shape`` (B, 6): Anny phenotypes (gender, age, muscle, weight, height, proportions).
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -34,12 +35,15 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from everybody.body import load_for_id
+from everybody.regressor.output import RegressorOutput
 from everybody.regressor.proxy import NUM_HEATMAPS, NUM_MASK_CHANNELS, PROXY_CHANNELS, RGB_CHANNELS
-from everybody.regressor.rotations import axis_angle_to_rot6d, rot6d_to_rotmat, rotmat_to_axis_angle
+from everybody.rotations import axis_angle_to_rot6d, rot6d_to_rotmat, rotmat_to_axis_angle
 
 __all__ = ["RegressorConfig", "Regressor", "load", "load_default", "default_checkpoint_path", "CHECKPOINT_FORMAT"]
 
 CHECKPOINT_FORMAT = "everybody-regressor/1"
+LinearLayers = Callable[[str, Tensor], Tensor]  # (layer name, input) -> the layer's output
 DEFAULT_CAM: tuple[float, float, float] = (0.9, 0.0, 0.0)
 
 
@@ -207,73 +211,6 @@ class Backbone(nn.Module):
         return torch.relu(self.fc(y.flatten(1)))
 
 
-class _PerSampleLinear(torch.autograd.Function):
-    """y_b = W_b x_b + c_b; the weight gradient is written as a contiguous outer product."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, w: Tensor, b: Tensor) -> Tensor:  # type: ignore[override]
-        ctx.save_for_backward(x, w)
-        return torch.baddbmm(b[:, :, None], w, x[:, :, None])[..., 0]
-
-    @staticmethod
-    def backward(ctx, g: Tensor):  # type: ignore[override]
-        x, w = ctx.saved_tensors
-        gx = torch.bmm(g[:, None, :], w)[:, 0] if ctx.needs_input_grad[0] else None
-        gw = g[:, :, None] * x[:, None, :] if ctx.needs_input_grad[1] else None
-        return gx, gw, g if ctx.needs_input_grad[2] else None
-
-
-def per_sample_linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
-    """x (B, in), weight (B, out, in), bias (B, out) -> (B, out): one linear layer per sample."""
-    return _PerSampleLinear.apply(x, weight, bias)
-
-
-class _RecordedLinear(torch.autograd.Function):
-    """y_b = W_b x_b + c_b whose weight gradient is left to a ``WeightGradRecorder``: the
-    backward pass logs (x, dL/dy) and returns no gradient for W."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, w: Tensor, b: Tensor, log: list) -> Tensor:  # type: ignore[override]
-        ctx.save_for_backward(x, w)
-        ctx.log = log
-        return torch.baddbmm(b[:, :, None], w, x[:, :, None])[..., 0]
-
-    @staticmethod
-    def backward(ctx, g: Tensor):  # type: ignore[override]
-        x, w = ctx.saved_tensors
-        ctx.log.append((x, g))
-        gx = torch.bmm(g[:, None, :], w)[:, 0] if ctx.needs_input_grad[0] else None
-        return gx, None, g if ctx.needs_input_grad[2] else None, None
-
-
-class WeightGradRecorder:
-    """Weight gradients of per-sample linear layers, one batched matrix product per layer.
-
-    A layer used K times in a forward pass (the IEF loop runs fc1, fc2 and dec three times)
-    has the weight gradient ``sum_k g_k x_k^T``; autograd would form K outer products of
-    (B, out, in) and add them. Here each use logs (x_k, g_k) in the backward pass and
-    ``weight_grads`` forms ``G X^T`` once, with G (B, out, K) and X (B, in, K).
-    """
-
-    def __init__(self) -> None:
-        self.logs: dict[str, list[tuple[Tensor, Tensor]]] = {}
-
-    def linear(self, name: str, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
-        """``per_sample_linear`` whose weight gradient this recorder collects under ``name``."""
-        return _RecordedLinear.apply(x, weight, bias, self.logs.setdefault(name, []))
-
-    def weight_grads(self) -> dict[str, Tensor]:
-        """{name: (B, out, in) gradient} of every layer used since the last call; clears the logs."""
-        out = {}
-        for name, log in self.logs.items():
-            if log:
-                xs = torch.stack([x for x, _ in log], 1)  # (B, K, in)
-                gs = torch.stack([g for _, g in log], 2)  # (B, out, K)
-                out[name] = torch.bmm(gs, xs)
-        self.logs = {}
-        return out
-
-
 class Regressor(nn.Module):
     """Proxy input -> body model parameters and weak camera (see the module docstring)."""
 
@@ -282,8 +219,6 @@ class Regressor(nn.Module):
         cfg = config or RegressorConfig()
         self.config = cfg
         if mean_root is None or mean_shape is None:
-            from everybody.body import load_for_id
-
             body = load_for_id(cfg.body_model)
             mean_root = body.upright_orient if mean_root is None else mean_root
             mean_shape = body.mean_shape(1)[0, : cfg.num_shape] if mean_shape is None else mean_shape
@@ -312,18 +247,14 @@ class Regressor(nn.Module):
     def mean_pose6d(self) -> Tensor:
         return self.mean_params[: self.config.num_joints * 6].reshape(self.config.num_joints, 6)
 
-    def split(self, theta: Tensor) -> dict[str, Tensor]:
-        """Flat (B, P) theta -> dict pose6d, rotmat, pose, shape, cam."""
+    def split(self, theta: Tensor) -> RegressorOutput:
+        """Flat (B, P) theta -> pose6d, rotmat, pose, shape, cam."""
         J, sl = self.config.num_joints, self.config.shape_slice
         pose6d = theta[:, : sl.start].reshape(-1, J, 6)
         rotmat = rot6d_to_rotmat(pose6d)
-        return {
-            "pose6d": pose6d,
-            "rotmat": rotmat,
-            "pose": rotmat_to_axis_angle(rotmat),
-            "shape": theta[:, sl],
-            "cam": theta[:, sl.stop :],
-        }
+        return RegressorOutput(
+            pose=rotmat_to_axis_angle(rotmat), shape=theta[:, sl], cam=theta[:, sl.stop :], rotmat=rotmat, pose6d=pose6d
+        )
 
     def trunk(self, x: Tensor) -> Tensor:
         """Input-dependent part without trainable head layers: x (B, C, S, S) -> (B, D) = flattened
@@ -339,36 +270,14 @@ class Regressor(nn.Module):
         prefixes = ("backbone.stem", "backbone.stages", "backbone.reduce")
         return [(n, p) for n, p in self.named_parameters() if n.startswith(prefixes)]
 
-    def head(
-        self,
-        trunk_out: Tensor,
-        weights: dict[str, Tensor] | None = None,
-        recorder: WeightGradRecorder | None = None,
-    ) -> dict[str, Tensor]:
+    def head(self, trunk_out: Tensor, linear: LinearLayers | None = None) -> RegressorOutput:
         """Feature fc (+ proxy-statistics fc) and iterative error feedback from the mean parameters.
 
-        weights: optional per-sample copies of the head's layers, ``"<layer>.weight"`` (B, out, in)
-        and ``"<layer>.bias"`` (B, out) for every layer of ``head_layer_names()``: sample b is then
-        computed with its own weights (batched matrix products, as the P-step needs).
-        A layer of ``fixed_inputs`` may come as ``"<layer>.delta"`` (B, out) instead of its
-        weight: it then computes ``W x + bias + delta`` with the shared pretrained W (delta =
-        the per-sample weight update times this fixed input, see ``fit.fixed_input_adam``).
-        recorder: with ``weights``, the weight gradients go to it instead of autograd (see
-        ``WeightGradRecorder``; the biases still get theirs from autograd).
+        linear: ``linear(name, x)`` evaluates the head's linear layer ``name`` (one of
+        ``head_layer_names()``) on x; None uses the layers themselves. The P-step passes its
+        per-sample weights this way (``everybody.fit.pstep``).
         """
-
-        def lin(name: str, x: Tensor) -> Tensor:
-            if weights is None:
-                return self.get_submodule(name)(x)
-            b = weights[name + ".bias"]
-            if name + ".delta" in weights:  # the shared weight stays frozen: detached
-                shared = self.get_submodule(name).weight.detach()
-                return torch.nn.functional.linear(x, shared) + b + weights[name + ".delta"]
-            w = weights[name + ".weight"]
-            if recorder is not None:
-                return recorder.linear(name, x, w, b)
-            return per_sample_linear(x, w, b)
-
+        lin = linear if linear is not None else self._own_linear
         maps, stats = self._split_trunk(trunk_out)
         feat = torch.relu(lin("backbone.fc", maps))
         if stats is not None:
@@ -379,6 +288,9 @@ class Regressor(nn.Module):
             h = torch.relu(lin("fc2", h))
             theta = theta + lin("dec", h)
         return self.split(theta)
+
+    def _own_linear(self, name: str, x: Tensor) -> Tensor:
+        return self.get_submodule(name)(x)
 
     def _split_trunk(self, trunk_out: Tensor) -> tuple[Tensor, Tensor | None]:
         if self.geo is None:
@@ -395,8 +307,12 @@ class Regressor(nn.Module):
         """The linear layers ``head`` uses, whose parameters are all the non-trunk ones."""
         return ["backbone.fc"] + ([] if self.geo is None else ["geo"]) + ["fc1", "fc2", "dec"]
 
-    def forward(self, x: Tensor) -> dict[str, Tensor]:
-        """x (B, C, S, S) proxy -> dict pose6d (B,22,6), rotmat (B,22,3,3), pose (B,22,3), shape (B,6), cam (B,3)."""
+    def shape_rows(self) -> tuple[str, slice]:
+        """The output layer and the rows of its output that decode the shape (``config.shape_slice``)."""
+        return "dec", self.config.shape_slice
+
+    def forward(self, x: Tensor) -> RegressorOutput:
+        """x (B, C, S, S) proxy -> pose6d (B,22,6), rotmat (B,22,3,3), pose (B,22,3), shape (B,6), cam (B,3)."""
         return self.head(self.trunk(x))
 
 

@@ -14,9 +14,10 @@ Channels of ``encode_proxy`` (in this order)
 * 17: background, 18..23: the six parts (head, torso, left arm, right arm, left leg, right leg) as a
   one-hot of the label map (0 background, 1..6 parts), nearest-neighbour resampled into the crop.
   Where nothing is known the seven channels are all zero: no mask (``labels=None``), crop pixels
-  outside the image, and -- our choice for silhouette masks (value 255) -- the foreground of a
-  silhouette, which is thus encoded only as "not background" (background channel 0, no part set).
-  This matches ``everybody.data.dataset``'s one-hot masks.
+  outside the image (``UNKNOWN``), and -- our choice for silhouette masks (``SILHOUETTE``, 255) --
+  the foreground of a silhouette, which is thus encoded only as "not background" (background
+  channel 0, no part set). ``UNKNOWN`` and ``SILHOUETTE`` are ``everybody.body.parts``' labels.
+  This matches ``everybody.data.batching``'s one-hot masks.
 * 24..26 (only with ``images``): RGB bilinearly resampled into the crop, normalised as (x - 127) / 128,
   0 outside the image.
 
@@ -45,6 +46,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from everybody.body.parts import NUM_PARTS, SILHOUETTE, UNKNOWN
 from everybody.camera import crop_box_from_bbox, crop_intrinsics
 
 __all__ = [
@@ -54,6 +56,7 @@ __all__ = [
     "RGB_CHANNELS",
     "crop_boxes",
     "crop_labels",
+    "crop_pixel_centres",
     "encode_proxy",
     "cam_to_translation",
     "translation_to_cam",
@@ -61,11 +64,9 @@ __all__ = [
 ]
 
 NUM_HEATMAPS = 17
-NUM_MASK_CHANNELS = 7  # background + 6 parts
+NUM_MASK_CHANNELS = NUM_PARTS + 1  # background + 6 parts
 PROXY_CHANNELS = NUM_HEATMAPS + NUM_MASK_CHANNELS  # 24
 RGB_CHANNELS = 3
-SILHOUETTE = 255
-UNKNOWN = 254  # internal label: "no information" (all seven mask channels zero)
 MIN_SCALE = 1e-3
 MIN_DEPTH = 1e-6
 
@@ -84,8 +85,8 @@ def crop_boxes(bbox_xywh: Tensor, margin: float = 1.2) -> Tensor:
     return torch.cat([boxes[:, :2], boxes[:, 2:].clamp_min(1.0)], -1)
 
 
-def _pixel_centres(boxes: Tensor, crop_size: int) -> tuple[Tensor, Tensor]:
-    """Image coordinates (B, S) of the crop's pixel-centre columns (x) and rows (y)."""
+def crop_pixel_centres(boxes: Tensor, crop_size: int) -> tuple[Tensor, Tensor]:
+    """Image coordinates (B, S) of the crop's pixel-centre columns (x) and rows (y), boxes (B, 3)."""
     k = (torch.arange(crop_size, dtype=boxes.dtype, device=boxes.device) + 0.5) / crop_size  # (S,)
     size = boxes[:, 2:3]
     xs = boxes[:, 0:1] - size / 2 + k * size
@@ -104,7 +105,7 @@ def crop_labels(labels: Tensor, boxes: Tensor, crop_size: int, fill: int = UNKNO
     if labels.shape[0] != boxes.shape[0]:
         raise ValueError(f"labels: batch {labels.shape[0]} != boxes batch {boxes.shape[0]}")
     B, H, W = labels.shape
-    xs, ys = _pixel_centres(boxes.to(torch.float32), crop_size)
+    xs, ys = crop_pixel_centres(boxes.to(torch.float32), crop_size)
     ix, iy = torch.floor(xs).long(), torch.floor(ys).long()  # (B, S)
     okx, oky = (ix >= 0) & (ix < W), (iy >= 0) & (iy < H)
     flat = iy.clamp(0, H - 1)[:, :, None] * W + ix.clamp(0, W - 1)[:, None, :]  # (B, S, S)
@@ -114,7 +115,7 @@ def crop_labels(labels: Tensor, boxes: Tensor, crop_size: int, fill: int = UNKNO
 
 
 def _label_table(dtype: torch.dtype, device: torch.device) -> Tensor:
-    """(256, 7) lookup: labels 0..6 -> one-hot; 254 (unknown), 255 (silhouette foreground) -> zeros."""
+    """(256, 7) lookup: labels 0..6 -> one-hot; UNKNOWN (254), SILHOUETTE (255) -> zeros."""
     table = torch.zeros(256, NUM_MASK_CHANNELS, dtype=dtype, device=device)
     table[:NUM_MASK_CHANNELS] = torch.eye(NUM_MASK_CHANNELS, dtype=dtype, device=device)
     return table
@@ -139,7 +140,7 @@ def _crop_rgb(images: Tensor, boxes: Tensor, crop_size: int) -> Tensor:
     """(B, H, W, 3) uint8 -> (B, 3, S, S) float, (x - 127) / 128, bilinear, 0 outside the image."""
     B, H, W, _ = images.shape
     img = (images.permute(0, 3, 1, 2).to(torch.float32) - 127.0) / 128.0
-    xs, ys = _pixel_centres(boxes.to(torch.float32), crop_size)
+    xs, ys = crop_pixel_centres(boxes.to(torch.float32), crop_size)
     gx = 2 * xs / W - 1  # align_corners=False: -1 is the left edge of pixel 0
     gy = 2 * ys / H - 1
     grid = torch.stack(torch.broadcast_tensors(gx[:, None, :], gy[:, :, None]), -1)  # (B, S, S, 2)
@@ -187,7 +188,7 @@ def encode_proxy(
             bad = (labels > NUM_MASK_CHANNELS - 1) & (labels != SILHOUETTE)
             if bool(bad.any()):
                 vals = torch.unique(labels[bad])[:8].tolist()
-                raise ValueError(f"labels: values {vals} are neither part labels 0..6 nor silhouette 255")
+                raise ValueError(f"labels: values {vals} are neither part labels 0..6 nor silhouette {SILHOUETTE}")
             crop = crop_labels(labels.to(keypoints.device), boxes, crop_size)
         table = _label_table(keypoints.dtype, keypoints.device)
         parts.append(table[crop.long()].permute(0, 3, 1, 2))

@@ -1,39 +1,42 @@
 """SPIN's HMR (``spin_hmr.SpinHMR``) behind the fitting core's regressor interface.
 
-The fitting core (``fit.run.build_targets``, ``fit.pstep``) drives any network ``net`` with
+The fitting core (``fit.targets.build_targets``, ``fit.pstep``) drives any network ``net`` with
 
 * ``net.config``: ``crop_size`` (px of the square input crop), ``box_margin`` (crop side =
   margin x the longer side of the COCO bbox), ``input`` ("proxy": keypoint / part maps of
   ``regressor.proxy``; "rgb": the image crop from ``encode_input``);
-* ``net(x) -> {"pose", "shape", "cam"}`` (tensors, so that ``torch.func.vmap`` can batch the
-  P-step's per-sample weight copies): pose (B, J, 3) axis-angle of the body model's J joints,
-  shape (B, S), cam (B, 3) SPIN's weak camera [s, tx, ty] of the crop (``regressor.proxy``).
+* ``net(x) -> RegressorOutput`` (a pytree, so that ``torch.func.vmap`` can batch the P-step's
+  per-sample weight copies): pose (B, J, 3) axis-angle of the body model's J joints, shape
+  (B, S), cam (B, 3) SPIN's weak camera [s, tx, ty] of the crop (``regressor.proxy``);
+* for a head-only P-step, ``fit.pstep.HeadOnlyNetwork`` (trunk, head, ...).
 
 ``SpinRegressor`` wraps a SpinHMR this way: its input is SPIN's, the RGB person crop of
 224 x 224 px, bilinear, black outside the image, in [0, 1] then ImageNet-normalised; its
 output is SMPL's 24 joints (global orientation in the camera frame, as SPIN predicts it) and
-10 betas. ``as_prediction`` turns an ``HMROutput`` into that dict.
+10 betas. Its trunk is the ResNet-50 with pooling, its head the IEF loop (``HEAD_LAYERS``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
 
+from everybody.regressor.output import RegressorOutput
+from everybody.regressor.proxy import crop_pixel_centres
 from everybody.regressor.spin_hmr import (
+    HEAD_LAYERS,
     IMG_NORM_MEAN,
     IMG_NORM_STD,
     SPIN_IMG_RES,
-    HMROutput,
     SpinHMR,
     load_spin_checkpoint,
 )
 
-__all__ = ["RGBInputConfig", "SpinRegressor", "as_prediction", "crop_rgb", "load_spin_regressor", "needs_rgb"]
+__all__ = ["RGBInputConfig", "SpinRegressor", "crop_rgb", "load_spin_regressor", "needs_rgb"]
 
 
 @dataclass(frozen=True)
@@ -45,23 +48,11 @@ class RGBInputConfig:
     input: str = "rgb"
 
 
-def as_prediction(out: HMROutput | Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """A network's output as the fitting core's dict {"pose", "shape", "cam"} (HMROutput or a dict)."""
-    if isinstance(out, HMROutput):
-        return {"pose": out.pose, "shape": out.shape, "cam": out.cam}
-    missing = [k for k in ("pose", "shape", "cam") if k not in out]
-    if missing:
-        raise ValueError(f"regressor output: missing {', '.join(missing)} (has {', '.join(out)})")
-    return dict(out)
-
-
 def crop_rgb(images: torch.Tensor | Sequence[torch.Tensor], boxes: torch.Tensor, crop_size: int) -> torch.Tensor:
     """(B, 3, H, W) float images in [0, 1] (or a list of (3, H_i, W_i)) -> (B, 3, S, S) crops in [0, 1].
 
     Crop pixel (i, j) samples the image bilinearly at the crop-box point of ``regressor.proxy``'s
     convention (centre ``(cx - size/2 + (j + 0.5) size / S, ...)``); outside the image it is 0 (black)."""
-    from everybody.regressor.proxy import _pixel_centres
-
     if isinstance(images, torch.Tensor):
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"images: expected (B, 3, H, W) RGB, got {tuple(images.shape)}")
@@ -70,7 +61,7 @@ def crop_rgb(images: torch.Tensor | Sequence[torch.Tensor], boxes: torch.Tensor,
         items = images
     if len(items) != boxes.shape[0]:
         raise ValueError(f"images: {len(items)} images for {boxes.shape[0]} boxes")
-    xs, ys = _pixel_centres(boxes.to(torch.float32), crop_size)
+    xs, ys = crop_pixel_centres(boxes.to(torch.float32), crop_size)
     out = []
     for b, img in enumerate(items):
         H, W = img.shape[-2:]
@@ -83,7 +74,8 @@ def crop_rgb(images: torch.Tensor | Sequence[torch.Tensor], boxes: torch.Tensor,
 
 
 class SpinRegressor(nn.Module):
-    """A SpinHMR as the P-step's network (module docstring); every weight is trainable ("all")."""
+    """A SpinHMR as the P-step's network (module docstring): every weight is trainable ("all"), or
+    the IEF head alone on the frozen ResNet's features (``fit.pstep.HeadOnlyNetwork``)."""
 
     def __init__(self, hmr: SpinHMR, box_margin: float = 1.2) -> None:
         super().__init__()
@@ -97,9 +89,37 @@ class SpinRegressor(nn.Module):
         crops = crop_rgb(images, boxes, self.config.crop_size).to(self.mean.device)
         return (crops - self.mean) / self.std
 
-    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        """(B, 3, 224, 224) normalised crops -> {"pose" (B, 24, 3), "shape" (B, 10), "cam" (B, 3)}."""
-        return as_prediction(self.hmr(x))
+    def forward(self, x: torch.Tensor) -> RegressorOutput:
+        """(B, 3, 224, 224) normalised crops -> pose (B, 24, 3), shape (B, 10), cam (B, 3), ..."""
+        return self.hmr(x)
+
+    def trunk(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, 224, 224) normalised crops -> (B, 2048) pooled ResNet-50 features."""
+        return self.hmr.features(x)
+
+    def head(
+        self, trunk_out: torch.Tensor, linear: Callable[[str, torch.Tensor], torch.Tensor] | None = None
+    ) -> RegressorOutput:
+        """SPIN's iterative error feedback from the mean parameters; ``linear(name, x)`` evaluates the
+        layer ``name`` of ``head_layer_names()`` (None: the layers themselves)."""
+        if linear is None:
+            return self.hmr.regress(trunk_out)
+        return self.hmr.regress(trunk_out, linear=lambda name, x: linear("hmr." + name, x))
+
+    def head_layer_names(self) -> list[str]:
+        return ["hmr." + n for n in HEAD_LAYERS]
+
+    def fixed_inputs(self, trunk_out: torch.Tensor) -> dict[str, torch.Tensor]:
+        """None: fc1, the first head layer, also sees the running estimate."""
+        return {}
+
+    def trunk_parameters(self) -> list[tuple[str, nn.Parameter]]:
+        head = tuple(n + "." for n in self.head_layer_names())
+        return [(n, p) for n, p in self.named_parameters() if not n.startswith(head)]
+
+    def shape_rows(self) -> tuple[str, slice]:
+        """The output layer and the rows of its output that decode the shape (all of ``decshape``)."""
+        return "hmr.decshape", slice(0, self.hmr.decshape.out_features)
 
 
 def load_spin_regressor(

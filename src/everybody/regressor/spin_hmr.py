@@ -11,22 +11,24 @@ starting from the buffers ``init_pose`` (1, 144), ``init_shape`` (1, 10), ``init
 (1, 3) (SPIN's ``smpl_mean_params.npz``: keys pose (144,), shape (10,), cam (3,)).
 
 Input: (B, 3, 224, 224) RGB in [0, 1] normalised with ImageNet mean/std (``IMG_NORM_MEAN``,
-``IMG_NORM_STD``). Output (``HMROutput``): SMPL rotations of the 24 joints from SPIN's 6D
-convention (``everybody.body.smpl.rot6d_to_matrix``), betas, and the weak-perspective
+``IMG_NORM_STD``). Output (``RegressorOutput``): SMPL rotations of the 24 joints from SPIN's 6D
+layout (``everybody.rotations.rot6d_to_rotmat(x, layout="spin")``), betas, and the weak-perspective
 camera ``[s, tx, ty]`` of the crop (normalised coordinates in [-1, 1]); see
 ``cam_to_translation`` for SPIN's perspective equivalent (focal length 5000 px, 224 px crop).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import roma
 import torch
 from torch import nn
 
-from everybody.body.smpl import matrix_to_axis_angle, rot6d_to_matrix
+from everybody.regressor.output import RegressorOutput
+from everybody.rotations import rot6d_to_rotmat
 
 __all__ = [
     "IMG_NORM_MEAN",
@@ -34,7 +36,6 @@ __all__ = [
     "SPIN_FOCAL_LENGTH",
     "SPIN_IMG_RES",
     "CheckpointError",
-    "HMROutput",
     "Bottleneck",
     "SpinHMR",
     "load_mean_params",
@@ -47,22 +48,11 @@ IMG_NORM_STD = (0.229, 0.224, 0.225)
 SPIN_FOCAL_LENGTH = 5000.0
 SPIN_IMG_RES = 224
 NPOSE = 24 * 6
+HEAD_LAYERS: tuple[str, ...] = ("fc1", "fc2", "decpose", "decshape", "deccam")  # the IEF loop's linear layers
 
 
 class CheckpointError(ValueError):
     """A checkpoint or mean-parameters file does not match the expected layout."""
-
-
-@dataclass
-class HMROutput:
-    """rotmat (B, 24, 3, 3), pose (B, 24, 3) axis-angle, shape (B, 10) betas, cam (B, 3) [s, tx, ty],
-    pose6d (B, 144) the raw 6D output."""
-
-    rotmat: torch.Tensor
-    pose: torch.Tensor
-    shape: torch.Tensor
-    cam: torch.Tensor
-    pose6d: torch.Tensor
 
 
 class Bottleneck(nn.Module):
@@ -184,19 +174,27 @@ class SpinHMR(nn.Module):
         init_shape: torch.Tensor | None = None,
         init_cam: torch.Tensor | None = None,
         n_iter: int | None = None,
-    ) -> HMROutput:
-        """Iterative error feedback from (B, 2048) features; init_* default to the mean buffers."""
+        linear: Callable[[str, torch.Tensor], torch.Tensor] | None = None,
+    ) -> RegressorOutput:
+        """Iterative error feedback from (B, 2048) features; init_* default to the mean buffers.
+
+        linear: ``linear(name, x)`` evaluates the linear layer ``name`` (``HEAD_LAYERS``) on x; None
+        uses the layers themselves (the P-step passes its per-sample weights this way)."""
+        lin = linear if linear is not None else self._own_linear
         b = feat.shape[0]
         pose = self.init_pose.expand(b, -1) if init_pose is None else init_pose
         shape = self.init_shape.expand(b, -1) if init_shape is None else init_shape
         cam = self.init_cam.expand(b, -1) if init_cam is None else init_cam
         for _ in range(self.n_iter if n_iter is None else n_iter):
-            x = self.drop2(self.fc2(self.drop1(self.fc1(torch.cat([feat, pose, shape, cam], 1)))))
-            pose = pose + self.decpose(x)
-            shape = shape + self.decshape(x)
-            cam = cam + self.deccam(x)
-        rotmat = rot6d_to_matrix(pose.reshape(b, 24, 6))
-        return HMROutput(rotmat=rotmat, pose=matrix_to_axis_angle(rotmat), shape=shape, cam=cam, pose6d=pose)
+            x = self.drop2(lin("fc2", self.drop1(lin("fc1", torch.cat([feat, pose, shape, cam], 1)))))
+            pose = pose + lin("decpose", x)
+            shape = shape + lin("decshape", x)
+            cam = cam + lin("deccam", x)
+        rotmat = rot6d_to_rotmat(pose.reshape(b, 24, 6), layout="spin")
+        return RegressorOutput(pose=roma.rotmat_to_rotvec(rotmat), shape=shape, cam=cam, rotmat=rotmat, pose6d=pose)
+
+    def _own_linear(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        return self.get_submodule(name)(x)
 
     def forward(
         self,
@@ -205,8 +203,8 @@ class SpinHMR(nn.Module):
         init_shape: torch.Tensor | None = None,
         init_cam: torch.Tensor | None = None,
         n_iter: int | None = None,
-    ) -> HMROutput:
-        """(B, 3, 224, 224) ImageNet-normalised RGB crops -> HMROutput."""
+    ) -> RegressorOutput:
+        """(B, 3, 224, 224) ImageNet-normalised RGB crops -> RegressorOutput."""
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"images: expected (B, 3, H, W), got {tuple(images.shape)}")
         return self.regress(self.features(images), init_pose, init_shape, init_cam, n_iter)

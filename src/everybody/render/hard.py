@@ -26,12 +26,18 @@ Backends: ``backend="torch"`` is the reference (face-pixel pairs as tensors, a s
 64-bit keys); ``"kernel"`` walks each face's box in a warp kernel (``hard_kernel``; 10-40x
 faster on a photo-sized overlay), with the same rules up to float64 rounding on exact edges;
 ``"auto"`` (the default) takes the kernel where warp runs and the reference otherwise.
+``hard_kernel`` is imported on first use: warp is an optional dependency.
+
+``depth_keys`` and ``resolve_zbuffer`` are the visibility rule (the nearest float32 depth,
+ties to the lower face index), shared with ``front.rasterize_front``, the float32 front-face
+variant that the synthetic world renders with.
 """
 
 from __future__ import annotations
 
 import torch
 
+from everybody.camera import NEAR_PLANE
 from everybody.render import pairs as P
 
 _KERNEL_ERROR: dict[str, str | None] = {}  # device -> why the kernel cannot run there (None: it can)
@@ -66,7 +72,7 @@ def rasterize(
     depth: torch.Tensor,
     faces: torch.Tensor,
     size: tuple[int, int],
-    near: float = 1e-4,
+    near: float = NEAR_PLANE,
     cull_backfaces: bool = False,
     chunk_pairs: int = 1 << 20,
     backend: str = "auto",
@@ -83,12 +89,8 @@ def rasterize(
         raise ValueError(f"backend: expected 'auto', 'kernel' or 'torch', got {backend!r}")
     H, W = P.check_mesh_inputs(pix, depth, faces, size)
     B, F = pix.shape[0], faces.shape[0]
-    device, dtype = pix.device, pix.dtype
-    npix = B * H * W
-    if B * F >= 1 << _FACE_BITS:
-        raise ValueError(
-            f"faces: batch x faces = {B * F} exceeds the z-buffer's {1 << _FACE_BITS} face slots"
-        )
+    dtype = pix.dtype
+    check_face_slots(B, F)
     with torch.no_grad():
         pix64, depth64 = pix.detach().to(torch.float64), depth.detach().to(torch.float64)
         sel = P.select_faces(pix64, depth64, faces, (H, W), near, 0.0, cull_backfaces)
@@ -104,7 +106,6 @@ def rasterize(
                 return _rasterize_kernel(etab, eown, kz, sel, (B, H, W), F, dtype)
             if backend == "kernel":
                 raise RuntimeError(f"rasterize(backend='kernel'): {why}")
-        best = torch.full((npix,), torch.iinfo(torch.long).max, dtype=torch.long, device=device)
         results = []
         for f0, f1 in P.chunk_ranges(knx * kny, chunk_pairs):
             sl = slice(f0, f1)
@@ -128,22 +129,56 @@ def rasterize(
             z = 1.0 / wsum
             bary = w / wsum[:, None]
             z32 = z.to(torch.float32)
-            bits = z32.view(torch.int32).to(torch.long)
-            key = (bits << _FACE_BITS) | keep.index_select(0, f)
+            key = depth_keys(z32, keep.index_select(0, f))
             pixel = kbatch.index_select(0, f) * (H * W) + row * W + col
-            best.scatter_reduce_(0, pixel, key, reduce="amin", include_self=True)
             results.append((pixel, key, bary, z32))
+        return resolve_zbuffer(results, (B, H, W), F, dtype, pix.device)
 
-        face_index = torch.full((npix,), -1, dtype=torch.long, device=device)
-        bary_map = torch.zeros(npix, 3, dtype=dtype, device=device)
-        zbuf = torch.full((npix,), float("inf"), dtype=dtype, device=device)
-        for pixel, key, bary, z32 in results:
-            win = torch.nonzero(best.index_select(0, pixel) == key).squeeze(1)
-            pw = pixel.index_select(0, win)
-            kw = key.index_select(0, win)
-            face_index.index_copy_(0, pw, torch.remainder(kw & ((1 << _FACE_BITS) - 1), F))
-            bary_map.index_copy_(0, pw, bary.index_select(0, win).to(dtype))
-            zbuf.index_copy_(0, pw, z32.index_select(0, win).to(dtype))
+
+def check_face_slots(num_meshes: int, num_faces: int) -> None:
+    """Raise ValueError when batch x faces exceeds the face slots of the z-buffer keys."""
+    if num_meshes * num_faces >= 1 << _FACE_BITS:
+        raise ValueError(
+            f"faces: batch x faces = {num_meshes * num_faces} exceeds the z-buffer's {1 << _FACE_BITS} face slots"
+        )
+
+
+def depth_keys(z32: torch.Tensor, flat_face: torch.Tensor) -> torch.Tensor:
+    """(P,) long z-buffer keys of face-pixel hits: the float32 depth's bits (positive floats
+    order as their bits) above the batch-flat face index ``b * F + f``, so the smallest key is
+    the nearest hit and equal depths go to the lower face index."""
+    return (z32.view(torch.int32).to(torch.long) << _FACE_BITS) | flat_face
+
+
+def resolve_zbuffer(
+    hits: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]],
+    shape: tuple[int, int, int],
+    F: int,
+    dtype: torch.dtype,
+    device: torch.device,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The visible hit per pixel: a scatter-min of ``depth_keys`` over all hits.
+
+    hits: chunks of (pixel b * H * W + i * W + j (P,) long, key (P,) long, perspective-correct
+    barycentrics (P, 3), float32 depth (P,)); shape (B, H, W); F faces per mesh. Returns
+    ``face_index`` (B, H, W) long (-1 background), ``bary`` (B, H, W, 3) (0 background) and
+    ``zbuf`` (B, H, W) (inf background) in ``dtype``, on ``device``.
+    """
+    B, H, W = shape
+    npix = B * H * W
+    best = torch.full((npix,), torch.iinfo(torch.long).max, dtype=torch.long, device=device)
+    for pixel, key, _, _ in hits:
+        best.scatter_reduce_(0, pixel, key, reduce="amin", include_self=True)
+    face_index = torch.full((npix,), -1, dtype=torch.long, device=device)
+    bary_map = torch.zeros(npix, 3, dtype=dtype, device=device)
+    zbuf = torch.full((npix,), float("inf"), dtype=dtype, device=device)
+    for pixel, key, bary, z32 in hits:
+        win = torch.nonzero(best.index_select(0, pixel) == key).squeeze(1)
+        pw = pixel.index_select(0, win)
+        kw = key.index_select(0, win)
+        face_index.index_copy_(0, pw, torch.remainder(kw & ((1 << _FACE_BITS) - 1), F))
+        bary_map.index_copy_(0, pw, bary.index_select(0, win).to(dtype))
+        zbuf.index_copy_(0, pw, z32.index_select(0, win).to(dtype))
     return face_index.view(B, H, W), bary_map.view(B, H, W, 3), zbuf.view(B, H, W)
 
 
@@ -187,7 +222,7 @@ def hard_part_labels(
     faces: torch.Tensor,
     face_parts: torch.Tensor,
     size: tuple[int, int],
-    near: float = 1e-4,
+    near: float = NEAR_PLANE,
     cull_backfaces: bool = False,
 ) -> torch.Tensor:
     """(B, H, W) uint8 label map: 0 background, ``face_parts + 1`` (1..6) for the visible face.

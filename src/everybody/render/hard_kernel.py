@@ -1,10 +1,10 @@
 """Z-buffer kernels (warp) for ``everybody.render.hard``: the per-pixel work of ``rasterize``.
 
-The PyTorch reference (``hard._rasterize_torch``) materialises every face-pixel pair of the
-faces' boxes (about a dozen pair-sized float64 tensors) and resolves visibility with a
-scatter-min over 64-bit keys; on a full-resolution photo overlay (the full mesh at about
-1000 x 1200 pixels) that takes about half a second. Here one kernel thread per face walks its
-box in registers. Three launches:
+The PyTorch reference (``hard.rasterize(backend="torch")``) materialises every face-pixel pair
+of the faces' boxes (about a dozen pair-sized float64 tensors) and resolves visibility with a
+scatter-min over 64-bit keys (``hard.resolve_zbuffer``); on a full-resolution photo overlay
+(the full mesh at about 1000 x 1200 pixels) that takes about half a second. Here one kernel
+thread per face walks its box in registers. Three launches:
 
 * ``_depth`` (per face): every covered pixel centre's depth, rounded to float32, into the
   z-buffer with an atomic minimum;

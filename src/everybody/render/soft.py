@@ -62,9 +62,10 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
+from everybody.body.parts import NUM_PARTS
+from everybody.camera import NEAR_PLANE
 from everybody.render import pairs as P
 
-NUM_PARTS = 6
 _AREA_EPS = 1e-8  # px^2: twice-area below which a face counts as degenerate
 _PLANE_AREA = 1e-2  # px^2: smallest twice-area used for a face's depth plane
 _LOG_D_FLOOR = -30.0  # log D below which a pair's depth-softmax weight may underflow to 0
@@ -99,7 +100,7 @@ class SoftRenderConfig:
     gamma: float = 1e-2
     eps: float = 1e-4
     chunk_pairs: int = 1 << 15
-    near: float = 1e-4
+    near: float = NEAR_PLANE
     cull_backfaces: bool = True
     merge_internal_edges: bool = True
     backend: Literal["auto", "kernel", "torch"] = "auto"

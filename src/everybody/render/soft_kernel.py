@@ -62,10 +62,10 @@ from __future__ import annotations
 import torch
 import warp as wp
 
+from everybody.body.parts import NUM_PARTS
 from everybody.render import warp_launch
 from everybody.render.warp_launch import arr, device_name, even, launch
 
-NUM_PARTS = 6
 # what a launch of ``_fwd_faces`` accumulates: the silhouette only; parts with a fixed exp
 # offset; parts with the per-pixel maximum of log w (pass 1: the maximum, pass 2: the weights)
 MODE_SIL = wp.constant(0)

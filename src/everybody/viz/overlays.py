@@ -13,6 +13,8 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
+from everybody.body.parts import NUM_PARTS, SILHOUETTE
+
 # Label colours: background, head, torso, left arm, right arm, left leg, right leg.
 PART_COLORS = np.array(
     [[0, 0, 0], [230, 190, 60], [60, 160, 230], [230, 80, 80], [250, 150, 150], [80, 200, 110], [160, 230, 170]],
@@ -25,7 +27,7 @@ COCO_EDGES = ((15, 13), (13, 11), (16, 14), (14, 12), (11, 12), (5, 11), (6, 12)
 def overlay_labels(image: np.ndarray, labels: np.ndarray, alpha: float = 0.55) -> np.ndarray:
     """Blend a (H, W) label map (0..6, 255 silhouette) over an (H, W, 3) uint8 image."""
     lab = labels.astype(np.int64)
-    lab = np.where(lab == 255, 2, np.clip(lab, 0, 6))
+    lab = np.where(lab == SILHOUETTE, 2, np.clip(lab, 0, NUM_PARTS))  # silhouettes in the torso colour
     color = PART_COLORS[lab].astype(np.float32)
     img = image.astype(np.float32)
     fg = (lab > 0)[..., None]
@@ -80,6 +82,7 @@ def shade_mesh(
     float32 in 0..1.
     """
     from everybody import render
+    from everybody.camera import project
 
     H, W = int(size[0]), int(size[1])
     ss = max(1, int(supersample))
@@ -87,7 +90,7 @@ def shade_mesh(
     f = faces.detach().long().cpu()
     Ks = K.detach().float().cpu().clone()
     Ks[:2] *= ss  # pixel coordinates scale with the origin at the top-left corner
-    pix, z = render.project_perspective(v[None], Ks[None])
+    pix, z = project(v[None], Ks[None])
     face_idx, bary, _ = render.rasterize(pix, z, f, (H * ss, W * ss))
     face_idx, bary = face_idx[0].reshape(-1), bary[0].float().reshape(-1, 3)
     hit = torch.nonzero(face_idx >= 0).squeeze(1)  # shade the covered pixels only
@@ -230,6 +233,7 @@ def save_fit_pictures(ds, stems, out, targets, theta, full_model, out_dir: str |
     """For each fitted item: [input + keypoints | fitted part masks | side view] as one PNG
     (downscaled to ``MAX_PICTURE_SIDE`` on the longer side)."""
     from everybody import render
+    from everybody.camera import project
     from everybody.io_utils import save_png_atomic
 
     out_dir = Path(out_dir)
@@ -250,7 +254,7 @@ def save_fit_pictures(ds, stems, out, targets, theta, full_model, out_dir: str |
             kp[:, :2] *= s
             Kb[:, :2] *= s
         left = draw_keypoints(image, kp)
-        pix, z = render.project_perspective(verts[b : b + 1], Kb)
+        pix, z = project(verts[b : b + 1], Kb)
         labels = render.hard_part_labels(pix, z, full_model.faces.cpu(), full_model.face_parts.cpu(), (h, w))[0]
         mid = overlay_labels(image, labels.numpy())
         # rendered at the panel's own (h, w): the body keeps its aspect (a square render resized

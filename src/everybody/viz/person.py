@@ -137,8 +137,9 @@ def fit_quality(
     ``keypoint_error_frac`` (that / the bbox's longer side).
     """
     from everybody import render
+    from everybody.camera import project
 
-    pix, z = render.project_perspective(vertices_cam[None].float(), K[None].float())
+    pix, z = project(vertices_cam[None].float(), K[None].float())
     labels = render.hard_part_labels(pix, z, body.faces, body.face_parts, size)[0].numpy()
     out: dict[str, Any] = {"labels": labels, "silhouette_iou": None, "mask_area_ratio": None}
     fit_fg = labels > 0
@@ -147,7 +148,7 @@ def fit_quality(
         union = int((fg | fit_fg).sum())
         out["silhouette_iou"] = float((fg & fit_fg).sum() / union) if union else None
         out["mask_area_ratio"] = float(fg.sum() / max(int(fit_fg.sum()), 1))
-    j2d, _ = render.project_perspective(joints3d[None].float(), K[None].float())
+    j2d, _ = project(joints3d[None].float(), K[None].float())
     kp = np.asarray(keypoints, np.float64)
     vis = kp[:, 2] > 0
     out["keypoint_error_px"] = out["keypoint_error_frac"] = None

@@ -53,7 +53,6 @@ stream) for up to ``max_rounds`` rounds, then falls back to a conservative stand
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import roma
@@ -61,25 +60,38 @@ import torch
 from torch import Tensor
 
 from everybody.body.base import BodyOutput
+from everybody.body.surface import vertex_normals
+from everybody.synth.pose_geometry import (
+    DEG,
+    Cursor,
+    Draw,
+    apply_view,
+    compose,
+    dir_elev_plane,
+    dir_flex_abd,
+    dominant_bone_names,
+    elev_plane_of,
+    merge_families,
+    mirror,
+    side_vertices,
+    swing,
+    view_rotation,
+)
 
 __all__ = [
     "FAMILIES",
+    "LIMITS",
     "NUM_POSE_UNIFORMS",
     "NUM_VIEW_UNIFORMS",
     "PoseConfig",
     "PoseSampler",
-    "view_rotation",
     "sample_view",
-    "apply_view",
     "sample_poses",
 ]
 
 FAMILIES: tuple[str, ...] = ("standing", "walking", "sitting", "arms_raised", "bending")
-NUM_POSE_UNIFORMS = 160  # uniforms consumed per candidate pose (fixed layout, see _Cursor)
+NUM_POSE_UNIFORMS = 160  # uniforms consumed per candidate pose (fixed layout, see Cursor)
 NUM_VIEW_UNIFORMS = 3
-_DEG = math.pi / 180.0
-
-Draw = Callable[[Tensor, tuple[int, ...]], Tensor]
 
 
 @dataclass
@@ -143,96 +155,6 @@ LIMITS: dict[str, tuple[float, float]] = {
 }
 
 _SPINE_WEIGHTS = (0.1, 0.2, 0.25, 0.25, 0.2)  # spine05 .. spine01
-
-
-class _Cursor:
-    """Hands out columns of a (B, NUM_POSE_UNIFORMS) uniform block in a fixed order."""
-
-    def __init__(self, u: Tensor) -> None:
-        self.u = u
-        self.i = 0
-
-    def take(self) -> Tensor:
-        if self.i >= self.u.shape[1]:
-            raise RuntimeError("pose sampler: NUM_POSE_UNIFORMS too small for the layout")
-        col = self.u[:, self.i]
-        self.i += 1
-        return col
-
-    def U(self, lo: float, hi: float) -> Tensor:
-        return lo + (hi - lo) * self.take()
-
-
-def _dir_flex_abd(flex: Tensor, abd: Tensor) -> Tensor:
-    """Left-canonical limb direction from flexion (forward, -Y) and abduction (outward, +X), degrees."""
-    f, a = flex * _DEG, abd * _DEG
-    return torch.stack([torch.sin(a), -torch.sin(f) * torch.cos(a), -torch.cos(f) * torch.cos(a)], -1)
-
-
-def _dir_elev_plane(elev: Tensor, plane: Tensor) -> Tensor:
-    """Left-canonical arm direction: elevation from hanging down, plane 0 = sideways, 90 = forward."""
-    e, p = elev * _DEG, plane * _DEG
-    return torch.stack([torch.sin(e) * torch.cos(p), -torch.sin(e) * torch.sin(p), -torch.cos(e)], -1)
-
-
-def _elev_plane_of(d: Tensor) -> tuple[Tensor, Tensor]:
-    elev = torch.rad2deg(torch.acos((-d[:, 2]).clamp(-1, 1)))
-    plane = torch.rad2deg(torch.atan2(-d[:, 1], d[:, 0]))
-    return elev, plane
-
-
-def _swing(a: Tensor, b: Tensor) -> Tensor:
-    """(B, 3) rotation vectors of the minimal rotations taking unit a to unit b."""
-    c = torch.linalg.cross(a.expand_as(b), b, dim=-1)
-    s = c.norm(dim=-1, keepdim=True)
-    cos = (a * b).sum(-1, keepdim=True)
-    ang = torch.atan2(s, cos)
-    return c / s.clamp_min(1e-9) * ang
-
-
-def _compose(*rotvecs: Tensor) -> Tensor:
-    """Rotation vector of R_1 R_2 ... R_k (applied right to left)."""
-    R = roma.rotvec_to_rotmat(rotvecs[0])
-    for r in rotvecs[1:]:
-        R = R @ roma.rotvec_to_rotmat(r)
-    return roma.rotmat_to_rotvec(R)
-
-
-def _mirror(rv: Tensor) -> Tensor:
-    """Mirror a rotation vector through the sagittal (x = 0) plane."""
-    return rv * rv.new_tensor([1.0, -1.0, -1.0])
-
-
-def dominant_bones(raw: torch.nn.Module) -> Tensor:
-    """(N,) long: the bone of each vertex's largest skinning weight (an ``anny.Anny`` module)."""
-    w = raw.vertex_bone_weights.detach()
-    idx = raw.vertex_bone_indices.detach().long()
-    return idx.gather(1, w.argmax(1, keepdim=True))[:, 0]
-
-
-def dominant_bone_names(raw: torch.nn.Module) -> list[str]:
-    """The name of each vertex's dominant bone (``dominant_bones``)."""
-    labels = list(raw.bone_labels)
-    return [labels[i] for i in dominant_bones(raw).tolist()]
-
-
-def side_vertices(names: list[str], side: str, keys: tuple[str, ...], stride: int) -> Tensor:
-    """Every ``stride``-th vertex whose dominant bone is on ``side`` ("L"/"R") and names one of ``keys``."""
-    sel = [i for i, nm in enumerate(names) if nm.endswith("." + side) and any(k in nm for k in keys)]
-    return torch.tensor(sel[::stride], dtype=torch.long)
-
-
-def merge_families(base: dict[str, Tensor], families: list[dict[str, Tensor]], fam: Tensor) -> dict[str, Tensor]:
-    """Per-item angles: each item takes, for every key, the value of its own family's dict
-    (``families[fam[b]]``) where that family sets the key, else the shared ``base`` value."""
-    params = {}
-    for key, val in base.items():
-        for k, fp in enumerate(families):
-            if key in fp:
-                sel = (fam == k).view(-1, *([1] * (val.ndim - 1)))
-                val = torch.where(sel, fp[key], val)
-        params[key] = val
-    return params
 
 
 class PoseSampler:
@@ -333,7 +255,7 @@ class PoseSampler:
         if u.ndim != 2 or u.shape[1] != self.num_uniforms:
             raise ValueError(f"u: expected (B, {self.num_uniforms}) uniforms, got {tuple(u.shape)}")
         u = u.to(self.dtype)
-        cur = _Cursor(u)
+        cur = Cursor(u)
         fam = self.family_of(cur.take())
         base = self._common(cur)
         fams = self._families(cur)
@@ -344,12 +266,12 @@ class PoseSampler:
             params = merge_families(base, fams, fam)
         return self._to_pose(params), fam
 
-    def _families(self, cur: _Cursor) -> list[dict[str, Tensor]]:
+    def _families(self, cur: Cursor) -> list[dict[str, Tensor]]:
         """Each family's angles, in ``FAMILIES`` order (drawn in that order from ``cur``)."""
         return [self._standing(cur), self._walking(cur), self._sitting(cur), self._arms_raised(cur),
                 self._bending(cur)]  # fmt: skip
 
-    def _common(self, c: _Cursor) -> dict[str, Tensor]:
+    def _common(self, c: Cursor) -> dict[str, Tensor]:
         p: dict[str, Tensor] = {
             "spine_flex": c.U(-8, 15), "spine_lat": c.U(-8, 8), "spine_twist": c.U(-15, 15),
             "neck_flex": c.U(-15, 20), "neck_lat": c.U(-10, 10), "neck_twist": c.U(-45, 45),
@@ -371,7 +293,7 @@ class PoseSampler:
         p.update(arms)
         return p
 
-    def _standing_legs(self, c: _Cursor) -> dict[str, Tensor]:
+    def _standing_legs(self, c: Cursor) -> dict[str, Tensor]:
         base = c.U(-5, 12)
         p = {}
         for s in "LR":
@@ -380,18 +302,18 @@ class PoseSampler:
             p[f"knee_{s}"] = c.U(0, 20) + 0.5 * p[f"hip_flex_{s}"].clamp_min(0)
         return p
 
-    def _standing_arms(self, c: _Cursor) -> dict[str, Tensor]:
+    def _standing_arms(self, c: Cursor) -> dict[str, Tensor]:
         sym = c.take() < 0.5
         fl, ab = c.U(-25, 45), c.U(5, 45)
         fr, ar = c.U(-25, 45), c.U(5, 45)
         fr = torch.where(sym, fl + c.U(-5, 5), fr)
         ar = torch.where(sym, ab + c.U(-5, 5), ar)
-        return {"arm_dir_L": _dir_flex_abd(fl, ab), "arm_dir_R": _dir_flex_abd(fr, ar)}
+        return {"arm_dir_L": dir_flex_abd(fl, ab), "arm_dir_R": dir_flex_abd(fr, ar)}
 
-    def _standing(self, c: _Cursor) -> dict[str, Tensor]:
+    def _standing(self, c: Cursor) -> dict[str, Tensor]:
         return {}  # the common parameters are the standing family
 
-    def _walking(self, c: _Cursor) -> dict[str, Tensor]:
+    def _walking(self, c: Cursor) -> dict[str, Tensor]:
         phase = c.U(0, 2 * math.pi)
         amp = c.U(15, 35)
         knee_amp = c.U(15, 50)
@@ -406,11 +328,11 @@ class PoseSampler:
             p[f"hip_abd_{s}"] = c.U(0, 8)
             leg_phase = phase + (1.2 if s == "L" else 1.2 + math.pi)
             p[f"knee_{s}"] = 5 + knee_amp * (0.5 + 0.5 * torch.sin(leg_phase))
-            p[f"arm_dir_{s}"] = _dir_flex_abd(5 - arm_gain * amp * sw, c.U(5, 20))
+            p[f"arm_dir_{s}"] = dir_flex_abd(5 - arm_gain * amp * sw, c.U(5, 20))
             p[f"elbow_{s}"] = c.U(10, 50)
         return p
 
-    def _sitting(self, c: _Cursor) -> dict[str, Tensor]:
+    def _sitting(self, c: Cursor) -> dict[str, Tensor]:
         hip, knee = c.U(70, 105), c.U(60, 110)
         lap = c.take() < 0.5
         p: dict[str, Tensor] = {"spine_flex": c.U(-10, 25), "pelvis_pitch": c.U(-15, 5)}
@@ -419,26 +341,26 @@ class PoseSampler:
             p[f"hip_abd_{s}"] = c.U(0, 25)
             p[f"knee_{s}"] = knee + c.U(-15, 15)
             p[f"ankle_flex_{s}"] = c.U(-10, 20)
-            lap_dir = _dir_flex_abd(c.U(20, 60), c.U(5, 25))
-            free_dir = _dir_flex_abd(c.U(-20, 45), c.U(5, 45))
+            lap_dir = dir_flex_abd(c.U(20, 60), c.U(5, 25))
+            free_dir = dir_flex_abd(c.U(-20, 45), c.U(5, 45))
             p[f"arm_dir_{s}"] = torch.where(lap[:, None], lap_dir, free_dir)
             p[f"elbow_{s}"] = torch.where(lap, c.U(30, 90), c.U(5, 70))
         return p
 
-    def _arms_raised(self, c: _Cursor) -> dict[str, Tensor]:
+    def _arms_raised(self, c: Cursor) -> dict[str, Tensor]:
         which = c.take()
         raise_l = (which < 0.75)[:, None]
         raise_r = ((which < 0.5) | (which >= 0.75))[:, None]
         p: dict[str, Tensor] = {}
         rest = self._standing_arms(c)
         for s, flag in (("L", raise_l), ("R", raise_r)):
-            up = _dir_elev_plane(c.U(90, 175), c.U(-20, 100))
+            up = dir_elev_plane(c.U(90, 175), c.U(-20, 100))
             p[f"arm_dir_{s}"] = torch.where(flag, up, rest[f"arm_dir_{s}"])
             p[f"elbow_{s}"] = torch.where(flag[:, 0], c.U(0, 110), c.U(5, 70))
             p[f"arm_twist_{s}"] = c.U(-40, 40)
         return p
 
-    def _bending(self, c: _Cursor) -> dict[str, Tensor]:
+    def _bending(self, c: Cursor) -> dict[str, Tensor]:
         pitch = c.U(20, 75)
         spine = c.U(0, 35)
         hip, knee = pitch + c.U(-10, 20), c.U(0, 35)
@@ -448,14 +370,14 @@ class PoseSampler:
             p[f"hip_flex_{s}"] = hip + c.U(-5, 5)
             p[f"hip_abd_{s}"] = c.U(0, 12)
             p[f"knee_{s}"] = knee + c.U(-5, 5)
-            p[f"arm_dir_{s}"] = _dir_flex_abd(hang + c.U(-10, 10), c.U(0, 20))
+            p[f"arm_dir_{s}"] = dir_flex_abd(hang + c.U(-10, 10), c.U(0, 20))
             p[f"elbow_{s}"] = c.U(5, 50)
         return p
 
-    def _safe(self, c: _Cursor, base: dict[str, Tensor]) -> dict[str, Tensor]:
+    def _safe(self, c: Cursor, base: dict[str, Tensor]) -> dict[str, Tensor]:
         p = {k: v for k, v in base.items()}
         for s in "LR":
-            p[f"arm_dir_{s}"] = _dir_flex_abd(c.U(-5, 10), c.U(35, 50))
+            p[f"arm_dir_{s}"] = dir_flex_abd(c.U(-5, 10), c.U(35, 50))
             p[f"elbow_{s}"] = c.U(5, 20)
             p[f"hip_flex_{s}"] = c.U(-3, 8)
             p[f"hip_abd_{s}"] = c.U(3, 8)
@@ -468,7 +390,7 @@ class PoseSampler:
 
         def lim(key: str, side: str = "") -> Tensor:
             lo, hi = limits[key]
-            return p[f"{key}_{side}" if side else key].clamp(lo, hi) * _DEG
+            return p[f"{key}_{side}" if side else key].clamp(lo, hi) * DEG
 
         B = p["spine_flex"].shape[0]
         dt = self.dtype
@@ -479,9 +401,9 @@ class PoseSampler:
         ez = torch.tensor([0.0, 0.0, 1.0], dtype=dt)
 
         # pelvis: upright, facing the camera, tilted forward by pelvis_pitch
-        pelvis = _compose(lim("pelvis_pitch")[:, None] * ex, lim("pelvis_roll")[:, None] * ey)
+        pelvis = compose(lim("pelvis_pitch")[:, None] * ex, lim("pelvis_roll")[:, None] * ey)
         up = self.model.upright_orient.to(dt).expand(B, 3)
-        pose[:, J["root"]] = _compose(up, pelvis)
+        pose[:, J["root"]] = compose(up, pelvis)
         spine = torch.stack([lim("spine_flex"), lim("spine_lat"), lim("spine_twist")], -1)
         for k, name in enumerate(("spine05", "spine04", "spine03", "spine02", "spine01")):
             pose[:, J[name]] = spine * _SPINE_WEIGHTS[k]
@@ -492,42 +414,40 @@ class PoseSampler:
         for s in "LR":
             d = p[f"arm_dir_{s}"]
             d = d / d.norm(dim=-1, keepdim=True)
-            elev, plane = _elev_plane_of(d)
+            elev, plane = elev_plane_of(d)
             # shoulder limits: extension (arm behind the body) at most 70 degrees, horizontal
             # adduction across the chest at most 140 degrees once the arm is raised
             elev = torch.where(plane < -30, elev.clamp(max=70), elev.clamp(max=limits["arm_elev"][1]))
             plane = torch.where(elev > 30, plane.clamp(max=limits["arm_plane"][1]), plane)
-            d = _dir_elev_plane(elev, plane)
-            clav_elev = lim("clav_elev", s) + 0.2 * (elev - 80).clamp_min(0) * _DEG
+            d = dir_elev_plane(elev, plane)
+            clav_elev = lim("clav_elev", s) + 0.2 * (elev - 80).clamp_min(0) * DEG
             clav = torch.stack([torch.zeros_like(clav_elev), -clav_elev, -lim("clav_prot", s)], -1)
             # the upper arm's delta acts in the clavicle's frame: aim there so the arm reaches d
             d = (roma.rotvec_to_rotmat(clav).transpose(-1, -2) @ d[..., None])[..., 0]
-            upper = _compose(d * lim("arm_twist", s)[:, None], _swing(self.d_upperarm, d))
-            elbow = _compose(
-                self.elbow_axis * (lim("elbow", s) - self.elbow_ref * _DEG)[:, None],
+            upper = compose(d * lim("arm_twist", s)[:, None], swing(self.d_upperarm, d))
+            elbow = compose(
+                self.elbow_axis * (lim("elbow", s) - self.elbow_ref * DEG)[:, None],
                 self.d_forearm * lim("forearm_twist", s)[:, None],
             )
-            wrist = _compose(
+            wrist = compose(
                 self.elbow_axis * lim("wrist_flex", s)[:, None],
                 self.wrist_dev_axis * lim("wrist_dev", s)[:, None],
             )
-            thigh = _dir_flex_abd(lim("hip_flex", s) / _DEG, lim("hip_abd", s) / _DEG)
-            hip = _compose(thigh * lim("hip_twist", s)[:, None], _swing(self.d_thigh, thigh))
-            knee = ex * (lim("knee", s) - self.knee_ref * _DEG)[:, None]
-            ankle = _compose(ex * lim("ankle_flex", s)[:, None], ez * lim("ankle_inv", s)[:, None])
+            thigh = dir_flex_abd(lim("hip_flex", s) / DEG, lim("hip_abd", s) / DEG)
+            hip = compose(thigh * lim("hip_twist", s)[:, None], swing(self.d_thigh, thigh))
+            knee = ex * (lim("knee", s) - self.knee_ref * DEG)[:, None]
+            ankle = compose(ex * lim("ankle_flex", s)[:, None], ez * lim("ankle_inv", s)[:, None])
             rots = {
                 "clavicle": clav, "upperarm01": upper, "lowerarm01": elbow, "wrist": wrist,
                 "upperleg01": hip, "lowerleg01": knee, "foot": ankle,
             }  # fmt: skip
             for name, rv in rots.items():
-                pose[:, J[f"{name}.{s}"]] = rv if s == "L" else _mirror(rv)
+                pose[:, J[f"{name}.{s}"]] = rv if s == "L" else mirror(rv)
         return pose
 
     # -- self-intersection ---------------------------------------------------------------------
     def self_intersecting(self, vertices: Tensor, normals: Tensor | None = None) -> Tensor:
         """(B, N, 3) posed full mesh -> (B,) bool: gross interpenetration (module docstring)."""
-        from everybody.data.shading import vertex_normals
-
         if normals is None:
             normals = vertex_normals(vertices, self.model.faces)
         tol = self.config.penetration_tol_m
@@ -544,33 +464,13 @@ class PoseSampler:
         return count >= self.config.min_penetrating_points
 
 
-def view_rotation(yaw: Tensor, pitch: Tensor, roll: Tensor) -> Tensor:
-    """(B,) radians -> (B, 3, 3) camera-frame rotation R = R_z(roll) R_x(pitch) R_y(yaw).
-
-    OpenCV camera axes: yaw turns the upright body about the vertical (y, down) axis, pitch tilts it
-    about x (towards / away from the camera), roll about the optical axis z.
-    """
-    z = torch.zeros_like(yaw)
-    ry = roma.rotvec_to_rotmat(torch.stack([z, yaw, z], -1))
-    rx = roma.rotvec_to_rotmat(torch.stack([pitch, z, z], -1))
-    rz = roma.rotvec_to_rotmat(torch.stack([z, z, roll], -1))
-    return rz @ rx @ ry
-
-
 def sample_view(u: Tensor, config: PoseConfig) -> tuple[Tensor, Tensor]:
     """(B, 3) uniforms -> (R (B, 3, 3), angles (B, 3) yaw, pitch, roll in degrees)."""
     yaw = config.yaw_range[0] + (config.yaw_range[1] - config.yaw_range[0]) * u[:, 0]
     pitch = config.pitch_max * (2 * u[:, 1] - 1)
     roll = config.roll_max * (2 * u[:, 2] - 1)
     ang = torch.stack([yaw, pitch, roll], -1)
-    return view_rotation(yaw * _DEG, pitch * _DEG, roll * _DEG), ang
-
-
-def apply_view(pose: Tensor, R: Tensor) -> Tensor:
-    """Compose a camera-frame rotation (B, 3, 3) onto the root: R_root <- R R_root."""
-    out = pose.clone()
-    out[:, 0] = roma.rotmat_to_rotvec(R @ roma.rotvec_to_rotmat(pose[:, 0]))
-    return out
+    return view_rotation(yaw * DEG, pitch * DEG, roll * DEG), ang
 
 
 def sample_poses(
@@ -585,8 +485,6 @@ def sample_poses(
     body is redrawn in the family of its first round (the family uniform of round 1 replaces
     later rounds'), so rejection does not skew the family weights.
     """
-    from everybody.data.shading import vertex_normals
-
     model = sampler.model
     B = shape.shape[0]
     pose = torch.zeros(B, 22, 3, dtype=sampler.dtype)

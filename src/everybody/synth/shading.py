@@ -2,11 +2,12 @@
 
 Model: colour = albedo * (ambient + (1 - ambient) * max(0, n . l)) over a background, then
 additive pixel noise, clamped and quantised to uint8. ``n`` is the perspective-correct
-interpolation of area-weighted vertex normals at the pixel (flipped to face the camera, so
-inward-wound or interior faces still shade), ``l`` a unit direction towards a directional light
-in the camera frame (OpenCV: x right, y down, z forward). Albedo is per body part (skin for head
-and arms, optional "clothes" colours for torso and legs), set per vertex and interpolated. Everything is batched; all randomness
-comes from uniforms passed in by the caller, so images are reproducible bit for bit.
+interpolation of area-weighted vertex normals (``body.surface.vertex_normals``) at the pixel
+(flipped to face the camera, so inward-wound or interior faces still shade), ``l`` a unit
+direction towards a directional light in the camera frame (OpenCV: x right, y down, z
+forward). Albedo is per body part (skin for head and arms, optional "clothes" colours for torso
+and legs), set per vertex and interpolated. Everything is batched; all randomness comes from
+uniforms passed in by the caller, so images are reproducible bit for bit.
 """
 
 from __future__ import annotations
@@ -16,10 +17,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from everybody.body.surface import vertex_normals
+
 __all__ = [
     "ShadingConfig",
     "NUM_APPEARANCE_UNIFORMS",
-    "vertex_normals",
     "sample_appearance",
     "background",
     "shade",
@@ -51,20 +53,6 @@ class ShadingConfig:
                 raise ValueError(f"ShadingConfig.{name}: expected a probability in [0, 1], got {v}")
         if self.pixel_noise < 0:
             raise ValueError(f"ShadingConfig.pixel_noise: expected >= 0, got {self.pixel_noise}")
-
-
-def vertex_normals(vertices: Tensor, faces: Tensor) -> Tensor:
-    """(B, N, 3) unit area-weighted vertex normals of a triangle mesh with faces (F, 3).
-
-    The orientation follows the face winding (outward for Anny's counter-clockwise faces).
-    """
-    f = faces.to(device=vertices.device, dtype=torch.long)
-    v0, v1, v2 = vertices[:, f[:, 0]], vertices[:, f[:, 1]], vertices[:, f[:, 2]]
-    fn = torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)  # (B, F, 3), length = 2 x area
-    n = torch.zeros_like(vertices)
-    for k in range(3):
-        n.index_add_(1, f[:, k], fn)
-    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
 def sample_appearance(u: Tensor, config: ShadingConfig) -> dict[str, Tensor]:

@@ -100,17 +100,16 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from everybody.data.poses import (
-    LIMITS,
-    PoseConfig,
-    PoseSampler,
-    _Cursor,
-    _dir_elev_plane,
-    _dir_flex_abd,
+from everybody.body.surface import vertex_normals
+from everybody.synth.pose_geometry import (
+    Cursor,
+    dir_elev_plane,
+    dir_flex_abd,
     dominant_bone_names,
     dominant_bones,
     side_vertices,
 )
+from everybody.synth.poses import LIMITS, PoseConfig, PoseSampler
 
 __all__ = [
     "WIDE_FAMILIES",
@@ -258,8 +257,6 @@ class WidePoseSampler(PoseSampler):
         nothing about inside or outside. Bodies that pass are then checked with
         ``mesh_collisions`` (more than ``MAX_HARD_FACES`` faces rejects).
         """
-        from everybody.data.shading import vertex_normals
-
         if normals is None:
             normals = vertex_normals(vertices, self.model.faces)
         tol = self.config.penetration_tol_m
@@ -285,13 +282,13 @@ class WidePoseSampler(PoseSampler):
         family (B,) index into ``WIDE_FAMILIES``; -1 for ``safe=True``, the fallback)."""
         return super().from_uniforms(u, safe)
 
-    def _families(self, cur: _Cursor) -> list[dict[str, Tensor]]:
+    def _families(self, cur: Cursor) -> list[dict[str, Tensor]]:
         """Today's five families, then the wide ones, in ``WIDE_FAMILIES`` order."""
         return [*super()._families(cur), self._running(cur), self._kicking(cur), self._lunge(cur),
                 self._throwing(cur), self._dance(cur), self._sitting_ground(cur), self._crouching(cur),
                 self._kneeling(cur), self._arms_overhead(cur), self._arms_crossed(cur)]  # fmt: skip
 
-    def _common(self, c: _Cursor) -> dict[str, Tensor]:
+    def _common(self, c: Cursor) -> dict[str, Tensor]:
         p: dict[str, Tensor] = {
             "spine_flex": c.U(-10, 20), "spine_lat": c.U(-12, 12), "spine_twist": c.U(-25, 25),
             "neck_flex": c.U(-25, 30), "neck_lat": c.U(-15, 15), "neck_twist": c.U(-60, 60),
@@ -314,10 +311,10 @@ class WidePoseSampler(PoseSampler):
         fr, ar = c.U(-35, 60), c.U(5, 60)
         fr = torch.where(sym, fl + c.U(-5, 5), fr)
         ar = torch.where(sym, ab + c.U(-5, 5), ar)
-        p["arm_dir_L"], p["arm_dir_R"] = _dir_flex_abd(fl, ab), _dir_flex_abd(fr, ar)
+        p["arm_dir_L"], p["arm_dir_R"] = dir_flex_abd(fl, ab), dir_flex_abd(fr, ar)
         return p
 
-    def _running(self, c: _Cursor) -> dict[str, Tensor]:
+    def _running(self, c: Cursor) -> dict[str, Tensor]:
         lead_left = c.take() < 0.5  # the lead (front) leg's side
         lean = c.U(0, 15)
         p: dict[str, Tensor] = {
@@ -333,8 +330,8 @@ class WidePoseSampler(PoseSampler):
         _side(
             p,
             "arm_dir",
-            _dir_flex_abd(c.U(-45, -10), c.U(5, 20)),
-            _dir_flex_abd(c.U(25, 70), c.U(5, 20)),
+            dir_flex_abd(c.U(-45, -10), c.U(5, 20)),
+            dir_flex_abd(c.U(25, 70), c.U(5, 20)),
             lead_left,
         )
         _side(p, "elbow", c.U(60, 110), c.U(60, 110), lead_left)
@@ -342,7 +339,7 @@ class WidePoseSampler(PoseSampler):
         p["spine_twist"] = torch.where(lead_left, -twist, twist)
         return p
 
-    def _kicking(self, c: _Cursor) -> dict[str, Tensor]:
+    def _kicking(self, c: Cursor) -> dict[str, Tensor]:
         lead_left = c.take() < 0.5  # the kicking leg's side
         front = c.take() < 0.6
         p: dict[str, Tensor] = {}
@@ -358,11 +355,11 @@ class WidePoseSampler(PoseSampler):
         _side(p, "knee", c.U(0, 45), c.U(0, 15), lead_left)
         _side(p, "ankle_flex", c.U(0, 45), c.U(-10, 10), lead_left)
         for s in "LR":
-            p[f"arm_dir_{s}"] = _dir_flex_abd(c.U(-20, 40), c.U(20, 90))
+            p[f"arm_dir_{s}"] = dir_flex_abd(c.U(-20, 40), c.U(20, 90))
             p[f"elbow_{s}"] = c.U(10, 90)
         return p
 
-    def _lunge(self, c: _Cursor) -> dict[str, Tensor]:
+    def _lunge(self, c: Cursor) -> dict[str, Tensor]:
         lead_left = c.take() < 0.5  # the front leg's side
         pitch = c.U(-5, 10)
         p: dict[str, Tensor] = {"pelvis_pitch": pitch, "spine_flex": c.U(-10, 10) - pitch}
@@ -373,17 +370,17 @@ class WidePoseSampler(PoseSampler):
         _side(p, "ankle_flex", c.U(-25, 0), c.U(10, 45), lead_left)
         up = c.take() < 0.35
         for s in "LR":
-            side_dir = _dir_flex_abd(c.U(-20, 40), c.U(5, 45))
-            up_dir = _dir_elev_plane(c.U(140, 175), c.U(20, 90))
+            side_dir = dir_flex_abd(c.U(-20, 40), c.U(5, 45))
+            up_dir = dir_elev_plane(c.U(140, 175), c.U(20, 90))
             p[f"arm_dir_{s}"] = torch.where(up[:, None], up_dir, side_dir)
             p[f"elbow_{s}"] = torch.where(up, c.U(0, 40), c.U(5, 90))
         return p
 
-    def _throwing(self, c: _Cursor) -> dict[str, Tensor]:
+    def _throwing(self, c: Cursor) -> dict[str, Tensor]:
         lead_left = c.take() < 0.5  # the throwing arm's side
         p: dict[str, Tensor] = {}
-        cocked = _dir_elev_plane(c.U(100, 170), c.U(-30, 30))
-        forward = _dir_elev_plane(c.U(40, 110), c.U(50, 110))
+        cocked = dir_elev_plane(c.U(100, 170), c.U(-30, 30))
+        forward = dir_elev_plane(c.U(40, 110), c.U(50, 110))
         _side(p, "arm_dir", cocked, forward, lead_left)
         _side(p, "elbow", c.U(40, 120), c.U(0, 60), lead_left)
         _side(p, "arm_twist", c.U(-60, -10), c.U(-30, 30), lead_left)
@@ -398,14 +395,14 @@ class WidePoseSampler(PoseSampler):
         _side(p, "hip_abd", c.U(0, 12), c.U(0, 12), lead_left)
         return p
 
-    def _dance(self, c: _Cursor) -> dict[str, Tensor]:
+    def _dance(self, c: Cursor) -> dict[str, Tensor]:
         lead_left = c.take() < 0.5  # the free leg's side
         p: dict[str, Tensor] = {
             "spine_flex": c.U(-20, 30), "spine_lat": c.U(-25, 25), "spine_twist": c.U(-35, 35),
             "neck_flex": c.U(-30, 30), "pelvis_pitch": c.U(-10, 20), "pelvis_roll": c.U(-8, 8),
         }  # fmt: skip
         for s in "LR":
-            p[f"arm_dir_{s}"] = _dir_elev_plane(c.U(0, 175), c.U(-30, 130))
+            p[f"arm_dir_{s}"] = dir_elev_plane(c.U(0, 175), c.U(-30, 130))
             p[f"elbow_{s}"] = c.U(0, 140)
             p[f"arm_twist_{s}"] = c.U(-45, 45)
         _side(p, "hip_flex", c.U(-25, 90), c.U(-10, 20), lead_left)
@@ -415,7 +412,7 @@ class WidePoseSampler(PoseSampler):
         _side(p, "hip_twist", c.U(-40, 40), c.U(-20, 20), lead_left)
         return p
 
-    def _sitting_ground(self, c: _Cursor) -> dict[str, Tensor]:
+    def _sitting_ground(self, c: Cursor) -> dict[str, Tensor]:
         v = c.take()
         extended, drawn = v < 0.4, (v >= 0.4) & (v < 0.7)  # else cross-legged
         back = c.U(0, 20)
@@ -433,15 +430,15 @@ class WidePoseSampler(PoseSampler):
             p[f"hip_twist_{s}"] = torch.where(extended | drawn, c.U(-10, 10), c.U(25, 45))
             p[f"ankle_flex_{s}"] = c.U(-5, 35)
             # arms: hands on the floor behind (extended legs), forward around the knees, or on the lap
-            floor = _dir_flex_abd(c.U(-45, -25), c.U(10, 25))
-            lap = _dir_flex_abd(c.U(20, 60), c.U(10, 30))
-            knees = _dir_flex_abd(c.U(40, 80), c.U(10, 25))
+            floor = dir_flex_abd(c.U(-45, -25), c.U(10, 25))
+            lap = dir_flex_abd(c.U(20, 60), c.U(10, 30))
+            knees = dir_flex_abd(c.U(40, 80), c.U(10, 25))
             arm = torch.where((extended & behind)[:, None], floor, torch.where(drawn[:, None], knees, lap))
             p[f"arm_dir_{s}"] = arm
             p[f"elbow_{s}"] = torch.where(extended & behind, c.U(0, 20), c.U(30, 100))
         return p
 
-    def _crouching(self, c: _Cursor) -> dict[str, Tensor]:
+    def _crouching(self, c: Cursor) -> dict[str, Tensor]:
         pitch = c.U(15, 50)
         p: dict[str, Tensor] = {"pelvis_pitch": pitch, "spine_flex": c.U(0, 35), "neck_flex": c.U(-40, 0)}
         thigh = c.U(60, 100)  # forward of vertical, world frame
@@ -453,11 +450,11 @@ class WidePoseSampler(PoseSampler):
             p[f"hip_twist_{s}"] = c.U(-25, 5)
             # foot level: plantar flexion = thigh - knee (clamped to the ankle's range: heels up)
             p[f"ankle_flex_{s}"] = thigh - knee + c.U(-10, 10)
-            p[f"arm_dir_{s}"] = _dir_flex_abd(c.U(10, 90), c.U(5, 35))
+            p[f"arm_dir_{s}"] = dir_flex_abd(c.U(10, 90), c.U(5, 35))
             p[f"elbow_{s}"] = c.U(10, 100)
         return p
 
-    def _kneeling(self, c: _Cursor) -> dict[str, Tensor]:
+    def _kneeling(self, c: Cursor) -> dict[str, Tensor]:
         v = c.take()
         upright, heels = v < 0.35, (v >= 0.35) & (v < 0.6)  # else on one knee
         lead_left = c.take() < 0.5  # one knee: the kneeling leg's side
@@ -475,30 +472,30 @@ class WidePoseSampler(PoseSampler):
         _side(p, "hip_abd", c.U(2, 15), c.U(2, 15), lead_left)
         return p
 
-    def _arms_overhead(self, c: _Cursor) -> dict[str, Tensor]:
+    def _arms_overhead(self, c: Cursor) -> dict[str, Tensor]:
         v = c.take()
         straight, bent = v < 0.4, (v >= 0.4) & (v < 0.8)  # else one of each
         bent_left = c.take() < 0.5
         p: dict[str, Tensor] = {"spine_lat": torch.where(c.take() < 0.4, c.U(-20, 20), c.U(-5, 5))}
         for s in "LR":
             is_bent = bent | (~straight & ~bent & (bent_left if s == "L" else ~bent_left))
-            p[f"arm_dir_{s}"] = _dir_elev_plane(c.U(150, 178), c.U(0, 90))
+            p[f"arm_dir_{s}"] = dir_elev_plane(c.U(150, 178), c.U(0, 90))
             p[f"elbow_{s}"] = torch.where(is_bent, c.U(90, 140), c.U(0, 30))
             p[f"arm_twist_{s}"] = c.U(-40, 40)
         return p
 
-    def _arms_crossed(self, c: _Cursor) -> dict[str, Tensor]:
+    def _arms_crossed(self, c: Cursor) -> dict[str, Tensor]:
         one = c.take() < 0.25  # only one arm across
         lead_left = c.take() < 0.5
         p: dict[str, Tensor] = {"spine_flex": c.U(-10, 10)}
         # the lead forearm crosses in front of (and a little above) the other one
         across = {
-            "arm_dir": [_dir_flex_abd(c.U(50, 65), c.U(15, 30)), _dir_flex_abd(c.U(20, 35), c.U(15, 30))],
+            "arm_dir": [dir_flex_abd(c.U(50, 65), c.U(15, 30)), dir_flex_abd(c.U(20, 35), c.U(15, 30))],
             "arm_twist": [c.U(35, 60), c.U(35, 60)],
             "elbow": [c.U(80, 100), c.U(95, 115)],
         }
         rest = {
-            "arm_dir": _dir_flex_abd(c.U(-10, 20), c.U(5, 25)),
+            "arm_dir": dir_flex_abd(c.U(-10, 20), c.U(5, 25)),
             "arm_twist": c.U(-20, 20),
             "elbow": c.U(5, 40),
         }

@@ -1,6 +1,6 @@
 """A quick FORMAT.md dataset of random bodies (smoke tests and benchmarks, not for training).
 
-Unlike ``everybody.data.synth`` (rendered images, exact part masks, annotation noise), this
+Unlike ``everybody.synth.generate`` (rendered images, exact part masks, annotation noise), this
 writes only what a pipeline check needs, in about a second: keypoints projected from random
 mild poses and shapes near the mean, a crude box mask around them and, optionally, the exact
 gt (joints, vertices, rest vertices, parameters, K).
@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from everybody.data.dataset import DatasetWriter
+from everybody.camera import project
+from everybody.data import DatasetWriter
 
 
 def write_random_bodies(
@@ -45,7 +46,7 @@ def write_random_bodies(
     K = torch.tensor([[focal, 0.0, size / 2], [0.0, focal, size / 2], [0.0, 0.0, 1.0]])
     with torch.no_grad():
         out = body(pose, shape, transl)
-    uv = (out.joints[..., :2] / out.joints[..., 2:]) @ K[:2, :2].T + K[:2, 2]
+    uv, _ = project(out.joints, K)
     with DatasetWriter(root) as w:
         for i in range(n):
             kp = torch.cat([uv[i], torch.full((uv.shape[1], 1), 2.0)], -1).numpy()
