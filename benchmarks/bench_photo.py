@@ -35,7 +35,7 @@ def detection_dataset(gt_dir: Path, det_dir: Path, out: Path, parts: str) -> dic
     as failures in eval)."""
     from everybody.data import Dataset, DatasetWriter
     from everybody.detect import Person, box_iou
-    from everybody.photos import _mask_of
+    from everybody.photos import mask_of
 
     gt = Dataset(gt_dir)
     det = Dataset(det_dir)
@@ -69,7 +69,7 @@ def detection_dataset(gt_dir: Path, det_dir: Path, out: Path, parts: str) -> dic
             gmask = gt.load_mask(i)[0] > 0
             dmask = det.load_mask(best)[0] > 0
             sil_iou.append(float((gmask & dmask).sum() / max((gmask | dmask).sum(), 1)))
-            mask = _mask_of(Person(keypoints=kd, scores=np.ones(17), mask=dmask, bbox=det.bboxes[best], score=1.0), parts)
+            mask = mask_of(Person(keypoints=kd, scores=np.ones(17), mask=dmask, bbox=det.bboxes[best], score=1.0), parts)
             w.add(item.stem, kd, det.bboxes[best], item.width, item.height, K=item.K,
                   image=(gt_dir / "images" / item.file_name).read_bytes(), mask=mask, file_name=item.file_name,
                   extras={"annotation": det.extras(best)["annotation"]})  # fmt: skip

@@ -27,10 +27,11 @@ from typer.testing import CliRunner
 
 from everybody.cli import app
 from everybody.data import Dataset, read_fits
+from everybody.data.labels import keep_labels, parse_label_rule
 from everybody.fit import label_ray
 from everybody.fit.config import FitConfig
 from everybody.fit.label_ray import RayConfig, fit_pool_ray
-from everybody.fit.labels import keep_labels, label_pool, parse_label_rule
+from everybody.fit.labels import label_pool
 from everybody.fit.pstep import PStepConfig
 from everybody.fit.qstep import QStepConfig
 from everybody.fit.recover import RecoveryConfig

@@ -24,18 +24,10 @@ from everybody.camera import project
 from everybody.data import FitWriter
 from everybody.measure import measure_girths, scale_factor, scale_measurements
 from everybody.viz.overlays import PART_COLORS, mesh_view_size, render_mesh_view
-from everybody.viz.person import (
-    COLUMNS,
-    PRIOR_SCALE,
-    PersonBody,
-    fit_quality,
-    format_measurements_table,
-    person_warnings,
-    to_viewer_frame,
-    write_measurements,
-    write_person_outputs,
-)
+from everybody.viz.person import PRIOR_SCALE, to_viewer_frame, write_person_outputs
+from everybody.viz.quality import PersonBody, fit_quality, person_warnings
 from everybody.viz.report import write_report
+from everybody.viz.table import COLUMNS, format_measurements_table, write_measurements
 
 H, W = 400, 300
 K = np.array([[500.0, 0, 150], [0, 500.0, 200], [0, 0, 1]])

@@ -12,7 +12,7 @@ import torch
 from everybody import render
 from everybody.camera import project
 from everybody.render import pairs as P
-from everybody.render import soft
+from everybody.render import soft_config
 from everybody.render.front import front_faces, rasterize_front, ray_hits
 
 # ----------------------------------------------------------------------------- reference
@@ -290,7 +290,7 @@ def test_depth_softmax_one_pass_equals_max_pass(monkeypatch):
         return out, p.grad, d.grad
 
     one = run()
-    monkeypatch.setattr(soft, "_EXP_RANGE", {})
+    monkeypatch.setattr(soft_config, "EXP_RANGE", {})
     two = run()
     for a, b in zip(one, two, strict=True):
         assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)

@@ -14,7 +14,7 @@ import torch
 from everybody import render
 from everybody.camera import project
 from everybody.render import pairs as P
-from everybody.render import soft
+from everybody.render import soft, soft_table
 from test_render import quads  # one builder of quad scenes for both renderer test files
 
 pytestmark = pytest.mark.skipif(
@@ -245,10 +245,10 @@ def test_spans_equal_reference(coarse):
     for size, sigma in ((128, 0.05), (96, 1.0)):
         pix, depth = _bodies(coarse, 3, size, seed=8, yaw=[0.0, 1.0, 2.5])
         cfg = render.SoftRenderConfig(sigma=sigma)
-        xy, zeta, plan = soft._prepare_kernel(pix, depth, coarse.faces, coarse.face_parts, (size, size), cfg)
+        xy, zeta, plan = soft_table.prepare_kernel(pix, depth, coarse.faces, coarse.face_parts, (size, size), cfg)
         _, spans, pmask = SK.classify(xy, zeta, plan, True)
-        table, sel = soft._face_table(pix, depth, coarse.faces, (size, size), cfg)
-        _, _, _, lo, width = soft._row_spans(table, sel, cfg)
+        table, sel = soft_table.face_table(pix, depth, coarse.faces, (size, size), cfg)
+        _, _, _, lo, width = soft_table.row_spans(table, sel, cfg)
         assert torch.equal(spans[0].long(), lo.long())
         assert torch.equal((spans[1] - spans[0] + 1).clamp_min(0).long(), width.long())
         # every pixel some pair reaches is classified, and only those
@@ -275,8 +275,8 @@ def test_threaded_cpu_launches_equal_serial(coarse, monkeypatch):
         monkeypatch.setattr(SK, "_MIN_SPLIT", 1)
         torch.set_num_threads(3)
         split = _run(pix, depth, coarse.faces, coarse.face_parts, (96, 96), KERNEL, sigma=0.5)
-        xy, zeta, plan = soft._prepare_kernel(pix, depth, coarse.faces, coarse.face_parts, (96, 96),
-                                              render.SoftRenderConfig(sigma=0.5))  # fmt: skip
+        xy, zeta, plan = soft_table.prepare_kernel(pix, depth, coarse.faces, coarse.face_parts, (96, 96),
+                                                    render.SoftRenderConfig(sigma=0.5))  # fmt: skip
         assert plan.face_ranges is not None and len(plan.face_ranges) == 3
         assert [int(plan.sel.batch[f0]) for f0, _ in plan.face_ranges] == [0, 1, 2]
         torch.set_num_threads(1)

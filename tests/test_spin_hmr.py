@@ -15,7 +15,6 @@ from everybody.regressor.spin_hmr import (
     HEAD_LAYERS,
     CheckpointError,
     SpinHMR,
-    cam_to_translation,
     load_mean_params,
     load_spin_checkpoint,
 )
@@ -174,11 +173,6 @@ def test_mean_params_validation(tmp_path: Path) -> None:
     np.savez(tmp_path / "m2.npz", pose=np.zeros(72), shape=np.zeros(10), cam=np.zeros(3))
     with pytest.raises(CheckpointError, match="'pose' has 72 values, expected 144"):
         load_mean_params(tmp_path / "m2.npz")
-
-
-def test_cam_to_translation() -> None:
-    t = cam_to_translation(torch.tensor([[0.9, 0.1, -0.2]]))
-    assert torch.allclose(t, torch.tensor([[0.1, -0.2, 2 * 5000.0 / (224 * 0.9)]]))
 
 
 def test_spin_regressor_is_a_head_only_network(files: dict) -> None:

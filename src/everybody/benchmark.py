@@ -9,13 +9,26 @@ obese, 202 / 204 standard).
 
 from __future__ import annotations
 
+import io
 import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+import torch
+
+from everybody import metrics as M
+from everybody import regressor as reg
+from everybody.body.anny import cache_dir
+from everybody.convert import ConvertConfig, convert
+from everybody.data import Dataset, read_fits
+from everybody.evaluate import evaluate
 from everybody.fit.config import FitConfig
 from everybody.fit.run import fit_dataset
+from everybody.fit.setup import load_fit_models
+from everybody.io_utils import atomic_write_bytes, atomic_write_json
+from everybody.synth import POSE_DISTRIBUTIONS, SynthConfig, generate
 
 # (label, method, shape loss, overrides)
 TABLE1: tuple[tuple[str, str, bool, dict], ...] = (
@@ -47,9 +60,6 @@ def dataset_dir(
 ) -> Path:
     """Make (or reuse) a synthetic split; returns its directory. ``poses``: "standard" (today's
     splits, ``<split>-n<N>-s<seed>``) or "wide" (``<split>-wide-n<N>-s<seed>``)."""
-    from everybody.body.anny import cache_dir
-    from everybody.synth import POSE_DISTRIBUTIONS, SynthConfig, generate
-
     if poses not in POSE_DISTRIBUTIONS:
         raise ValueError(f"poses: expected one of {', '.join(POSE_DISTRIBUTIONS)}, got {poses!r}")
     root = root or cache_dir() / "data"
@@ -85,9 +95,6 @@ def run_benchmark(
 ) -> dict:
     """Run every method of Table 1 (``study="methods"``) or Table 2 (``"iterations"``, with L_shape) and evaluate
     on a ``poses`` ("standard" | "wide") split."""
-    from everybody import regressor as reg
-    from everybody.evaluate import evaluate
-
     rows = TABLE1 if study == "methods" else TABLE2_SHAPE
     if methods:
         rows = tuple(r for r in rows if r[0] in methods)
@@ -114,8 +121,6 @@ def run_benchmark(
 
 def _percentiles(items: list[dict]) -> dict[str, float | None]:
     """Median and 90th percentile over items of each ``PERCENTILE_KEYS`` metric (None if undefined)."""
-    import numpy as np
-
     out: dict[str, float | None] = {}
     for k in PERCENTILE_KEYS:
         v = np.asarray([it[k] for it in items if it.get(k) is not None], dtype=float)
@@ -144,12 +149,10 @@ def format_benchmark(res: dict) -> str:
 def plot_figure4(results: list[dict], path: Path) -> Path:
     """The paper's Figure 4 analogue: MPJPE (x) against PVE-T (y), mm, one point per method and
     split, from ``run_benchmark`` results (``study="methods"``); written as a PNG (matplotlib)."""
-    import matplotlib
+    import matplotlib  # the viz / photo extra: only for the figure
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from everybody.io_utils import atomic_write_bytes
 
     fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=120)
     markers = {"obese": "o", "standard": "s"}
@@ -171,8 +174,6 @@ def plot_figure4(results: list[dict], path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
-    import io
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     plt.close(fig)
@@ -180,8 +181,6 @@ def plot_figure4(results: list[dict], path: Path) -> Path:
 
 
 def save_json(res: dict, path: Path) -> None:
-    from everybody.io_utils import atomic_write_json
-
     atomic_write_json(path, res)
 
 
@@ -201,12 +200,6 @@ def keypoints3d_errors(fits_dir: Path, data_dir: Path) -> dict:
     extra (``keypoints3d``: 17 rows [x, y, z, v] COCO-17 metres, camera frame, as the Human3.6M reader
     writes it); only labelled joints (v > 0) count, MPJPE after mid-hip alignment (items with both hips).
     Returns {"n", "mean": {"mpjpe", "pa_mpjpe"}, "failures": [{"stem", "reason"}]}."""
-    import numpy as np
-    import torch
-
-    from everybody import metrics as M
-    from everybody.data import Dataset, read_fits
-
     ds = Dataset(data_dir)
     status = {it["stem"]: it for it in read_fits(fits_dir / "fits", check_files=False).items}
     rows: dict[str, list[float]] = {"mpjpe": [], "pa_mpjpe": []}
@@ -254,10 +247,6 @@ def run_real_benchmark(
     of the annotations for Human3.6M, whose SPIN npz has no camera). The conversion resumes; fits are
     recomputed. ``convert_config``: a ``ConvertConfig`` (default: ``base``'s SMPL file for gt and, for
     SSP-3D, the paper's PVE-T >= 22.5 mm subset)."""
-    from everybody.convert import ConvertConfig, convert
-    from everybody.evaluate import evaluate
-    from everybody.fit.setup import load_fit_models
-
     if dataset not in REAL_TABLES:
         raise ValueError(f"dataset {dataset!r}: the real-data tables are {', '.join(REAL_TABLES)}")
     work = Path(work)

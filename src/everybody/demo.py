@@ -18,14 +18,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from everybody import body
+from everybody.benchmark import dataset_dir, format_benchmark, run_benchmark, save_json
+from everybody.detect import load_mediapipe
+from everybody.fit.config import FitConfig
+from everybody.fit.run import fit_dataset
+from everybody.io_utils import save_png_atomic
+from everybody.pipeline import fit_photos
+from everybody.viz import render_mesh_view
+
 
 def bodies_picture(out: Path) -> list[dict]:
     """Slim vs obese body (front and side), with their anthropometry; returns the anthropometry rows."""
-    import everybody as eb
-    from everybody.io_utils import save_png_atomic
-    from everybody.viz import render_mesh_view
-
-    m = eb.body.load("anny")
+    m = body.load("anny")
     shapes = torch.tensor([[0.0, 0.8, 0.5, 0.1, 0.5, 0.5], [0.0, 0.8, 0.0, 1.0, 0.5, 0.5]])
     pose = m.zero_pose(2)
     pose[:, 0] = m.upright_orient
@@ -46,7 +51,7 @@ def bodies_picture(out: Path) -> list[dict]:
 def pve_t_plot(results: dict[str, dict], path: Path) -> bool:
     """Bar chart of PVE-T per method and split (needs matplotlib, the ``viz`` extra)."""
     try:
-        import matplotlib
+        import matplotlib  # the viz extra (optional)
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
@@ -75,13 +80,13 @@ def sample_photos() -> list[Path]:
     """Photos of real people shipped inside installed packages (none when those are missing)."""
     found = []
     try:
-        import matplotlib.cbook
+        import matplotlib.cbook  # optional: the viz / photo extras
 
         found.append(Path(matplotlib.cbook.get_sample_data("grace_hopper.jpg", asfileobj=False)))
     except (ImportError, OSError, ValueError):
         pass
     try:
-        import skimage
+        import skimage  # optional: the photo extra
 
         found.append(Path(skimage.__file__).parent / "data" / "astronaut.png")
     except ImportError:
@@ -93,17 +98,13 @@ def photo_demo(out: Path) -> dict | None:
     """Fit the sample photos into ``out`` with the default photo pipeline; None without the extra."""
     photos = sample_photos()
     try:
-        from everybody.detect import _mediapipe
-
-        _mediapipe()
+        load_mediapipe()
     except ImportError as e:
         print(f"(photos skipped: {e})")
         return None
     if not photos:
         print("(photos skipped: no sample photo found in the installed packages)")
         return None
-    from everybody.pipeline import fit_photos
-
     staged = out / "input"
     staged.mkdir(parents=True, exist_ok=True)
     for p in photos:  # one folder, so the stems are the photos' names
@@ -118,10 +119,6 @@ def photo_demo(out: Path) -> dict | None:
 
 def run_demo(out: Path, n: int = 16) -> dict:
     """Run the demo into ``out``; prints the tables; returns the results."""
-    from everybody.benchmark import dataset_dir, format_benchmark, run_benchmark, save_json
-    from everybody.fit.config import FitConfig
-    from everybody.fit.run import fit_dataset
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     print("== bodies: slim vs obese (Anny, full mesh) -> bodies.png")

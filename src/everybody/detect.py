@@ -25,11 +25,14 @@ are: median error 0.12 torso lengths at visibility 0.1-0.2, against 0.06 for vis
 
 from __future__ import annotations
 
+import os
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["BLAZEPOSE_TO_COCO", "DetectConfig", "Person", "PersonDetector", "detect_people", "MissingExtra"]
+__all__ = ["BLAZEPOSE_TO_COCO", "DetectConfig", "Person", "PersonDetector", "detect_people", "load_mediapipe",
+           "MissingExtra"]
 
 # COCO-17 order (FORMAT.md) -> BlazePose landmark index
 BLAZEPOSE_TO_COCO = (0, 2, 5, 7, 8, 11, 12, 13, 14, 15, 16, 23, 24, 25, 26, 27, 28)
@@ -72,13 +75,13 @@ class Person:
     notes: list[str] = field(default_factory=list)
 
 
-def _mediapipe():
-    import os
-
+def load_mediapipe():
+    """The ``mediapipe`` module (the ``photo`` extra), its C++ logging quietened; ``MissingExtra``
+    (an ImportError) naming the extra when it is not installed."""
     os.environ.setdefault("GLOG_minloglevel", "2")  # MediaPipe's C++ warnings, before it loads
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     try:
-        import mediapipe as mp  # noqa: F401 - heavy import, only when detecting
+        import mediapipe as mp  # the photo extra (optional), and a heavy import: only when detecting
     except ImportError as e:
         raise MissingExtra(
             f"detecting people needs MediaPipe ({e}); install the photo extra: pip install 'everybody[photo]'"
@@ -91,9 +94,6 @@ class _quiet_stderr:
     applies); Python exceptions are unaffected."""
 
     def __enter__(self) -> None:
-        import os
-        import sys
-
         try:
             sys.stderr.flush()
             self._saved = os.dup(2)
@@ -104,8 +104,6 @@ class _quiet_stderr:
             self._saved = None
 
     def __exit__(self, *exc: object) -> None:
-        import os
-
         if self._saved is not None:
             os.dup2(self._saved, 2)
             os.close(self._saved)
@@ -116,7 +114,7 @@ class PersonDetector:
 
     def __init__(self, config: DetectConfig | None = None) -> None:
         self.config = config or DetectConfig()
-        mp = _mediapipe()
+        mp = load_mediapipe()
         with _quiet_stderr():
             self._pose = mp.solutions.pose.Pose(
                 static_image_mode=True,

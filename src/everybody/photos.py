@@ -26,16 +26,24 @@ person per image), stem ``<photo stem>_p<k>`` with k = 1, 2, ... by decreasing b
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from PIL import Image
+from tqdm import tqdm
 
+from everybody.data import DatasetWriter
+from everybody.data.layout import IMAGES_DIR
+from everybody.data.parts_from_keypoints import parts_from_keypoints
+from everybody.data.photo import PhotoError, collect_photos, read_photo
 from everybody.detect import DetectConfig, Person, PersonDetector
 from everybody.io_utils import atomic_write_json
 
@@ -69,10 +77,6 @@ def person_stem(photo_stem: str, k: int) -> str:
 
 def _settings_hash(cfg: PhotoConfig) -> str:
     """8 hex digits of the settings that change what is written for a photo."""
-    import hashlib
-    import json
-    from dataclasses import asdict
-
     d = asdict(cfg)
     d.pop("flush_every", None)
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:8]
@@ -85,8 +89,6 @@ def _photo_key(path: Path, settings: str) -> str:
 
 
 def _jpeg(rgb: np.ndarray, quality: int) -> bytes:
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.fromarray(rgb).save(buf, format="JPEG", quality=quality, subsampling=0)
     return buf.getvalue()
@@ -104,13 +106,11 @@ def _camera(photo: Any, cfg: PhotoConfig) -> tuple[np.ndarray, str]:
     return K, src
 
 
-def _mask_of(person: Person, mode: PartsMode) -> np.ndarray:
+def mask_of(person: Person, mode: PartsMode) -> np.ndarray:
     if mode == "auto":
         mode = "keypoints" if bool((person.keypoints[list(_TORSO_JOINTS), 2] > 0).all()) else "silhouette"
     if mode == "silhouette":
         return person.mask
-    from everybody.data.parts_from_keypoints import parts_from_keypoints
-
     return parts_from_keypoints(person.mask, person.keypoints)
 
 
@@ -133,8 +133,6 @@ class _Log:
         self.path = root / PHOTOS_LOG
         self.records: dict[str, dict[str, Any]] = {}
         if self.path.is_file():
-            import json
-
             try:
                 obj = json.loads(self.path.read_text(encoding="utf-8"))
                 self.records = {r["key"]: r for r in obj.get("photos", []) if isinstance(r, dict) and "key" in r}
@@ -158,11 +156,6 @@ def detect_photos(
     """Detect the people of every photo under ``inputs`` (files and/or folders) and write the
     dataset ``out_dir`` (module docstring). Returns ``{"photos", "people", "no_person",
     "failed": [{"source", "error"}], "skipped", "dataset"}``. Bad photos are recorded and skipped."""
-    from tqdm import tqdm
-
-    from everybody.data import DatasetWriter
-    from everybody.data.photo import PhotoError, collect_photos, read_photo
-
     cfg = config or PhotoConfig()
     out = Path(out_dir)
     bad_inputs: list[dict[str, str]] = []
@@ -255,8 +248,6 @@ def detect_photos(
 
 
 def _write_people(writer: Any, photo: Any, people: list[Person], stem: str, cfg: PhotoConfig, rec: dict) -> None:
-    from everybody.data.layout import IMAGES_DIR
-
     H, W = photo.rgb.shape[:2]
     K, cam_src = _camera(photo, cfg)
     data = _jpeg(photo.rgb, cfg.jpeg_quality)
@@ -270,7 +261,7 @@ def _write_people(writer: Any, photo: Any, people: list[Person], stem: str, cfg:
                 "score": round(float(person.score), 4),
             },
         }
-        mask = _mask_of(person, cfg.parts)
+        mask = mask_of(person, cfg.parts)
         if first is None:
             writer.add(s, person.keypoints, person.bbox, W, H, K=K, image=data, mask=mask, file_name=s + ".jpg",
                        replace=True, extras=extras)  # fmt: skip

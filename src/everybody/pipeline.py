@@ -16,15 +16,24 @@ regressor, both Anny meshes, the warp kernels): on a 2-core CPU the two overlap.
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from everybody import regressor as reg
+from everybody.body.anny import load_anny
+from everybody.data import Dataset
 from everybody.fit.config import FitConfig
 from everybody.fit.run import fit_dataset
 from everybody.photos import PhotoConfig, detect_photos
+from everybody.render import hard, soft
+from everybody.viz.person import write_person_outputs
+from everybody.viz.report import write_report
+from everybody.viz.table import format_measurements_table
 
 __all__ = ["fit_photos", "DATASET_SUBDIR"]
 
@@ -51,13 +60,6 @@ def fit_photos(
     output rows, "table": the measurements as text, "report": path of report.html, "seconds":
     wall time of each stage}``.
     """
-    import time
-    from concurrent.futures import ThreadPoolExecutor
-
-    from everybody.data import Dataset
-    from everybody.viz.person import format_measurements_table, write_person_outputs
-    from everybody.viz.report import write_report
-
     out = Path(out_dir)
     data_dir = out / DATASET_SUBDIR
     cfg = fit_config or FitConfig()
@@ -85,10 +87,6 @@ def _prefetch(cfg: FitConfig, device: str, regressor: torch.nn.Module | None) ->
     """Load the warp kernels and, for the default Anny setting, the shipped regressor (unless one
     is given or ``cfg.checkpoint`` names another) and the fit's and outputs' Anny meshes into this
     process's caches; returns the regressor to fit with (None: ``fit_dataset`` loads it from ``cfg``)."""
-    from everybody import regressor as reg
-    from everybody.body.anny import load_anny
-    from everybody.render import hard, soft
-
     soft.kernel_unavailable(torch.device(device))
     hard.kernel_unavailable(torch.device(device))
     if cfg.body_model != "anny":

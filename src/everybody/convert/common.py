@@ -27,8 +27,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from PIL import Image
 
 from everybody.body import keypoints as kp
+from everybody.body.smpl import load_smpl
 from everybody.data.errors import DataError, DataFileNotFound
 from everybody.data.writer import DatasetWriter
 from everybody.io_utils import atomic_write_json
@@ -239,8 +242,6 @@ def round_list(x: Any, decimals: int = 6) -> list[Any]:
 
 def image_size(path: Path) -> tuple[int, int]:
     """(width, height) from the image header (no decode)."""
-    from PIL import Image
-
     with Image.open(path) as img:
         return int(img.size[0]), int(img.size[1])
 
@@ -263,8 +264,6 @@ def _link_into(src: Path, dst: Path) -> None:
 
 
 def _read_mask(spec: ItemSpec, width: int, height: int) -> np.ndarray:
-    from PIL import Image
-
     m = spec.mask
     if isinstance(m, Path):
         with Image.open(m) as img:
@@ -305,8 +304,6 @@ class SMPLGroundTruth:
         self._models: dict[str, Any] = {}
 
     def model(self, gender: str) -> Any:
-        from everybody.body.smpl import load_smpl
-
         key = gender if self.per_gender else "neutral"
         if key not in self._models:
             self._models[key] = load_smpl(self.path, gender=key)
@@ -318,8 +315,6 @@ class SMPLGroundTruth:
         """Translation that puts SMPL(pose with root R @ R_root, betas) where R @ SMPL_world + t is.
 
         SMPL rotates about its rest pelvis j0, so transl_cam = R (j0 + transl_world) + t - j0."""
-        import torch
-
         m = self.model(gender)
         with torch.no_grad():
             shape = torch.as_tensor(np.asarray(betas, np.float64)[None, :10], dtype=m.v_template.dtype)
@@ -327,8 +322,6 @@ class SMPLGroundTruth:
         return rot @ (j0 + transl_world) + t - j0
 
     def arrays(self, smpl: Mapping[str, Any], K: np.ndarray) -> dict[str, Any]:
-        import torch
-
         m = self.model(str(smpl["gender"]))
         dt = m.v_template.dtype
         pose = torch.as_tensor(np.asarray(smpl["pose"], np.float64).reshape(1, 24, 3), dtype=dt)
@@ -350,8 +343,6 @@ class SMPLGroundTruth:
 
     def pvet_from_mean_mm(self, betas: np.ndarray, gender: str) -> float:
         """PVE-T (FORMAT.md: centroid-centred rest meshes) of ``betas`` against the mean shape, mm."""
-        import torch
-
         m = self.model(gender)
         dt = m.v_template.dtype
         with torch.no_grad():

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from everybody.body import keypoints as kp
 from everybody.convert.common import (
     ConvertConfig,
     ConvertError,
@@ -179,7 +180,5 @@ def convert_3dpw(root: Path, out: Path, config: ConvertConfig | None = None) -> 
 
 def _scores(conf: np.ndarray) -> list[float]:
     """OpenPose-18 confidences -> COCO-17 ``keypoint_scores`` (0 where COCO has no such joint)."""
-    from everybody.body import keypoints as kp
-
     out, _valid = kp.convert(np.asarray(conf, np.float64)[:, None], "openpose18", "coco")
     return [round(float(c), 4) for c in np.asarray(out)[:, 0]]

@@ -13,8 +13,8 @@ starting from the buffers ``init_pose`` (1, 144), ``init_shape`` (1, 10), ``init
 Input: (B, 3, 224, 224) RGB in [0, 1] normalised with ImageNet mean/std (``IMG_NORM_MEAN``,
 ``IMG_NORM_STD``). Output (``RegressorOutput``): SMPL rotations of the 24 joints from SPIN's 6D
 layout (``everybody.rotations.rot6d_to_rotmat(x, layout="spin")``), betas, and the weak-perspective
-camera ``[s, tx, ty]`` of the crop (normalised coordinates in [-1, 1]); see
-``cam_to_translation`` for SPIN's perspective equivalent (focal length 5000 px, 224 px crop).
+camera ``[s, tx, ty]`` of the crop (normalised coordinates in [-1, 1]); its perspective
+translation in the full image is ``everybody.regressor.proxy.cam_to_translation``, the one owner.
 """
 
 from __future__ import annotations
@@ -40,7 +40,6 @@ __all__ = [
     "SpinHMR",
     "load_mean_params",
     "load_spin_checkpoint",
-    "cam_to_translation",
 ]
 
 IMG_NORM_MEAN = (0.485, 0.456, 0.406)
@@ -208,16 +207,6 @@ class SpinHMR(nn.Module):
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"images: expected (B, 3, H, W), got {tuple(images.shape)}")
         return self.regress(self.features(images), init_pose, init_shape, init_cam, n_iter)
-
-
-def cam_to_translation(
-    cam: torch.Tensor, focal_length: float = SPIN_FOCAL_LENGTH, img_res: int = SPIN_IMG_RES
-) -> torch.Tensor:
-    """(B, 3) weak-perspective [s, tx, ty] -> (B, 3) camera translation [tx, ty, 2 f / (img_res s)] (metres),
-    SPIN's perspective equivalent of its crop camera (OpenCV axes; the body already rotated into it)."""
-    s = cam[:, 0]
-    tz = 2.0 * focal_length / (img_res * s + 1e-9)
-    return torch.stack([cam[:, 1], cam[:, 2], tz], dim=-1)
 
 
 def _short(keys: list[str], limit: int = 8) -> str:

@@ -22,6 +22,7 @@ from torch import Tensor
 from everybody.body.parts import UNKNOWN
 from everybody.data.dataset import Dataset
 from everybody.data.errors import DataError
+from everybody.data.labels import filter_label_items
 from everybody.data.records import parse_params
 from everybody.regressor.model import RegressorConfig
 from everybody.regressor.proxy import crop_boxes, crop_labels, default_intrinsics, encode_proxy
@@ -146,9 +147,6 @@ def load_train_data(dirs: Sequence[str], rcfg: RegressorConfig, body: Any, max_i
     """Preload and concatenate the datasets ``dirs`` (see ``TrainData``); ``max_label_loss``: see ``TrainConfig``."""
     parts = [_load_dataset(d, rcfg, max_items, workers) for d in dirs]
     if max_label_loss is not None:
-        # a local import: everybody.fit imports everybody.regressor (an import cycle at module level)
-        from everybody.fit.labels import filter_label_items
-
         parts = filter_label_items(parts, list(dirs), max_label_loss, quiet=False)
     cat = {k: torch.cat([p[k] for p in parts]) for k in parts[0] if k != "sources"}
     verts, rest = _gt_meshes(body, cat["gt_pose"], cat["gt_shape"], cat["has_gt"])

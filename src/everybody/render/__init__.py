@@ -20,7 +20,8 @@ Conventions shared by every function here:
 from __future__ import annotations
 
 from everybody.render.hard import hard_part_labels, rasterize
-from everybody.render.soft import SoftRenderConfig, soft_iou_loss, soft_part_masks, soft_silhouette
+from everybody.render.soft import soft_iou_loss, soft_part_masks, soft_silhouette
+from everybody.render.soft_config import SoftRenderConfig
 
 __all__ = [
     "SoftRenderConfig",

@@ -188,7 +188,7 @@ def kernel_unavailable(device: torch.device) -> str | None:
     key = "cpu" if device.type == "cpu" else f"cuda:{device.index if device.index is not None else 0}"
     if key not in _KERNEL_ERROR:
         try:
-            from everybody.render import hard_kernel
+            from everybody.render import hard_kernel  # on use: warp is optional (module notes)
 
             hard_kernel.load(key)
             _KERNEL_ERROR[key] = None
@@ -206,7 +206,7 @@ def _rasterize_kernel(
     F: int,
     dtype: torch.dtype,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    from everybody.render import hard_kernel
+    from everybody.render import hard_kernel  # on use: warp is optional (module notes)
 
     B, H, W = shape
     win, bary, zbuf = hard_kernel.zbuffer(etab, eown, kz, sel.x0, sel.y0, sel.nx, sel.ny, sel.batch, shape)

@@ -1,12 +1,12 @@
 """Fused soft-mask kernels (warp): the per-pair work of ``everybody.render.soft`` in registers.
 
-The PyTorch reference (``soft._SoftRaster``) evaluates chunks of face-pixel pairs with about
+The PyTorch reference (``soft_reference.SoftRaster``) evaluates chunks of face-pixel pairs with about
 40 element-wise passes over pair-sized tensors forward and as many backward, and builds the
 26-row face table with some 60 small autograd ops; it is bound by memory traffic and, for
 small batches, by per-op overhead. Here one kernel thread per face does it all, and only
 per-pixel sums touch memory. Forward, four launches (five with a small gamma):
 
-* ``_table_fwd``: the face table (``soft._face_table``'s layout) from the face vertices;
+* ``_table_fwd``: the face table (``soft_table.face_table``'s layout) from the face vertices;
 * ``_classify``: each face's row spans (the columns of each box row; stored, (2, R)), and per
   pixel the parts whose spans reach it and whether some face covers it for sure (``SOLID``:
   inside the face, each silhouette edge's line > 4.2 sqrt(sigma) away, so x > 17.6 and
@@ -26,14 +26,14 @@ its 26 table entries in registers, ``_table_bwd`` takes them back to the face's 
 inverse depths (hand-written adjoints; torch's autograd does the rest: the gather from the
 vertices, the per-image depth normaliser). Nothing pair-sized is ever stored.
 
-Same pairs as the reference: the span bounds come from ``soft._bounds_from_rows`` (torch, the
+Same pairs as the reference: the span bounds come from ``soft_table._bounds_from_rows`` (torch, the
 same function the reference uses) and each row's first and last column are rounded as the
 reference's ``torch.addcmul`` rounds them (once: a fused multiply-add on AVX2/AVX512 CPUs and
 on CUDA; ``_fma``), so the kernels enumerate exactly the reference's pairs (a test checks it
 row by row; on a CPU where torch's addcmul were not fused, a row end could differ where the
 bound falls within a rounding of an integer, changing a pair with D ~ eps). The depth
 softmax amplifies the rounding of a pair's inverse depth 1 / gamma times (100), so that too is
-copied exactly: the depth plane's table rows come from torch (``soft._edge_rows``) and each
+copied exactly: the depth plane's table rows come from torch (``soft_table._edge_rows``) and each
 pair's log-weight is rounded as the reference rounds it (``_log_weight``). What differs is
 summation order and some algebra (log(1 - D) and D, the edge distances): masks agree to ~2e-6
 and gradients to ~5e-6 in norm, as close to a float64 evaluation as the float32 reference is.
@@ -52,6 +52,13 @@ this module once (a few seconds), later processes load it in milliseconds. numba
 dependency and a separate CUDA path; ``torch.compile`` did not fuse the backward and recompiles
 per process (README, "Speed"). Forward and backward are written by hand (not with warp's
 automatic differentiation): the backward recomputes each pair instead of taping it.
+
+One module for one algorithm (about 1200 lines, over the project's 500): warp compiles a
+Python module's functions and kernels as one unit, cached and loaded as one (``load``, which
+``soft.kernel_unavailable`` calls once per device), and the forward and backward kernels share
+the ``wp.func`` helpers that round every pair as the reference does (``_fma``, ``_log_weight``,
+``_col_lo``, ``_col_hi``); split into forward, backward and launch modules, a change to one
+helper would have to stay in step across three compiled modules.
 """
 
 # ruff: noqa: UP018 - in a warp kernel, ``x = float(0.0)`` declares a variable that loops and
@@ -72,7 +79,7 @@ MODE_SIL = wp.constant(0)
 MODE_ONE_PASS = wp.constant(1)
 MODE_MAX = wp.constant(2)
 MODE_SECOND = wp.constant(3)
-_PLANE_AREA = wp.constant(1e-2)  # soft._PLANE_AREA
+_PLANE_AREA = wp.constant(1e-2)  # soft_table._PLANE_AREA
 _TINY = float(torch.finfo(torch.float32).tiny)
 
 # our own adjoints: no warp backward code is generated (halves the compile time)
@@ -122,14 +129,14 @@ def _log_weight(l1: float, x: float, zr: float, z1: float, ul: float, zlo: float
 
 @wp.func
 def _col_lo(q: wp.array2d(dtype=float), f: int, v: float) -> float:
-    """First column of a box row, as ``soft._row_spans`` computes it (bit for bit)."""
+    """First column of a box row, as ``soft_table.row_spans`` computes it (bit for bit)."""
     t = wp.max(wp.max(_fma(q[0, f], q[3, f], v), _fma(q[1, f], q[4, f], v)), _fma(q[2, f], q[5, f], v))
     return wp.max(wp.ceil(wp.clamp(t, -1.0, 1.0e6)), 0.0)
 
 
 @wp.func
 def _col_hi(q: wp.array2d(dtype=float), f: int, v: float, lim: float) -> float:
-    """Last column of a box row, as ``soft._row_spans`` computes it (bit for bit)."""
+    """Last column of a box row, as ``soft_table.row_spans`` computes it (bit for bit)."""
     t = wp.min(wp.min(_fma(q[0, f], q[3, f], v), _fma(q[1, f], q[4, f], v)), _fma(q[2, f], q[5, f], v))
     return wp.min(wp.floor(wp.clamp(t, -1.0, 1.0e6)), lim - 1.0)
 
@@ -159,7 +166,7 @@ def _table_fwd(
     table: wp.array2d(dtype=float),
     first: int,
 ):
-    """The face table of ``soft._face_table`` (26 rows, layout in soft.py), one thread per
+    """The face table of ``soft_table.face_table`` (26 rows, layout in soft_table.py), one thread per
     face; the depth plane's rows (6, 13, 20) are torch's, bit-identical to the reference's."""
     f = wp.tid() + first
     ox = float(fx0[f])
@@ -586,7 +593,7 @@ def _fwd_faces(
         c0 = oc0 + sc0 * v
         c1 = oc1 + sc1 * v
         c2 = oc2 + sc2 * v
-        zr = _fma(_fma(oz, sz, v), z1, float(lo))  # as soft._span_coef (the plane at column lo)
+        zr = _fma(_fma(oz, sz, v), z1, float(lo))  # as soft_reference._span_coef (the plane at column lo)
         prow = pbase + r * W
         j = int(lo)
         while j < hi + 1:
@@ -820,7 +827,7 @@ def _bwd_faces(
         e0 = pen[0, f]
         e1 = pen[1, f]
         e2 = pen[2, f]
-    # gradients of the table entries (names as in the table layout, soft.py)
+    # gradients of the table entries (names as in the table layout, soft_table.py)
     g_sa0 = float(0.0)
     g_sa1 = float(0.0)
     g_sa2 = float(0.0)
@@ -1004,7 +1011,7 @@ def load(device: str = "cpu") -> None:
 class KernelPlan:
     """What the kernels need besides the vertices: the faces' boxes, signs, parts, merged
     edges, depth-plane rows and the column bounds of their rows (both computed by torch as
-    the reference computes them, ``soft._edge_rows``) and the box of pixels any pair touches."""
+    the reference computes them, ``soft_table._edge_rows``) and the box of pixels any pair touches."""
 
     def __init__(self, sel, sgn, plane, q_lo, q_hi, part, pen, batch: int, size: tuple[int, int], rs: float):
         self.H, self.W = size
@@ -1086,7 +1093,7 @@ _MIN_SPLIT = 4096  # faces (or box rows) below which a CPU launch is not split
 
 def classify(xy: torch.Tensor, zeta: torch.Tensor, plan: KernelPlan, with_parts: bool):
     """The face table (26, K), the row spans (2, R) int32 (first and last column of every box
-    row, as ``soft._row_spans``) and the pixel classes (B * H * W,) int32: bits 0-5 the parts
+    row, as ``soft_table.row_spans``) and the pixel classes (B * H * W,) int32: bits 0-5 the parts
     whose spans reach the pixel, bit 6 ``SOLID``."""
     dev = xy.device
     load(device_name(xy))
@@ -1108,7 +1115,7 @@ def classify(xy: torch.Tensor, zeta: torch.Tensor, plan: KernelPlan, with_parts:
 
 class SoftRasterKernel(torch.autograd.Function):
     """Face vertices (K, 6) and normalised inverse depths (K, 3) -> soft part masks
-    (B, 6, H * W) or the soft silhouette (B, H * W); the model of ``soft._SoftRaster``.
+    (B, 6, H * W) or the soft silhouette (B, H * W); the model of ``soft_reference.SoftRaster``.
 
     The masks are written over the weight accumulator and saved for the backward pass (the
     weights' shares are the masks divided by the silhouette): modifying the returned tensor

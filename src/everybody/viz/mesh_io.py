@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
+
+from everybody.viz.overlays import PART_COLORS
 
 
 def export_mesh(path: str | Path, vertices, faces, face_parts=None) -> Path:
@@ -12,11 +15,7 @@ def export_mesh(path: str | Path, vertices, faces, face_parts=None) -> Path:
 
     With ``face_parts`` (F,) the faces are coloured with ``PART_COLORS``. Written atomically.
     """
-    import os
-
-    import trimesh
-
-    from everybody.viz.overlays import PART_COLORS
+    import trimesh  # 0.5 s to import: only when a mesh is written
 
     path = Path(path)
     v = np.asarray(vertices.detach().cpu() if hasattr(vertices, "detach") else vertices, np.float64)

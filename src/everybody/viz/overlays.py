@@ -13,7 +13,10 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
+from everybody import render
 from everybody.body.parts import NUM_PARTS, SILHOUETTE
+from everybody.camera import project
+from everybody.io_utils import save_png_atomic
 
 # Label colours: background, head, torso, left arm, right arm, left leg, right leg.
 PART_COLORS = np.array(
@@ -53,8 +56,10 @@ def draw_keypoints(
     return np.asarray(pil)
 
 
-def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """(N, 3) unit, area-weighted vertex normals of a mesh (N, 3) with faces (F, 3)."""
+def _shading_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """(N, 3) unit, area-weighted vertex normals of a mesh (N, 3) with faces (F, 3). Kept beside
+    ``body.surface.vertex_normals``, the same normals summed in another order (face by face here,
+    corner slot by corner slot there): swapping changes pixels of the sample photos' pictures."""
     v = vertices.float()
     f = faces.long().to(v.device)
     tri = v[f]
@@ -81,9 +86,6 @@ def shade_mesh(
     Returns rgb (H, W, 3) float32 in 0..255 (premultiplied by coverage) and coverage (H, W)
     float32 in 0..1.
     """
-    from everybody import render
-    from everybody.camera import project
-
     H, W = int(size[0]), int(size[1])
     ss = max(1, int(supersample))
     v = vertices_cam.detach().float().cpu()
@@ -95,7 +97,7 @@ def shade_mesh(
     face_idx, bary = face_idx[0].reshape(-1), bary[0].float().reshape(-1, 3)
     hit = torch.nonzero(face_idx >= 0).squeeze(1)  # shade the covered pixels only
     fid = face_idx[hit]
-    vn = vertex_normals(v, f)
+    vn = _shading_normals(v, f)
     tri = f[fid]  # (P, 3) vertex ids
     b = bary[hit][..., None]
     n = (vn[tri] * b).sum(1)
@@ -232,10 +234,6 @@ MAX_PICTURE_SIDE = 2048  # px: larger images are downscaled for the --viz pictur
 def save_fit_pictures(ds, stems, out, targets, theta, full_model, out_dir: str | Path) -> None:
     """For each fitted item: [input + keypoints | fitted part masks | side view] as one PNG
     (downscaled to ``MAX_PICTURE_SIDE`` on the longer side)."""
-    from everybody import render
-    from everybody.camera import project
-    from everybody.io_utils import save_png_atomic
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     verts = out.vertices.detach().cpu()

@@ -20,6 +20,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
+
+from everybody.body.parts import PART_NAMES
+from everybody.io_utils import atomic_write_text
+from everybody.viz.overlays import PART_COLORS
 
 __all__ = ["write_report", "render_report", "REPORT_NAME"]
 
@@ -89,8 +94,6 @@ def _num(v: Any, scale: float = 1.0, unit: str = "", nd: int = 1) -> str:
 
 def _data_uri(path: Path, photo: bool) -> str | None:
     """Base64 data URI of an image file, downscaled; JPEG for photos, PNG for mesh views."""
-    from PIL import Image
-
     if not path.is_file():
         return None
     with Image.open(path) as im:
@@ -201,9 +204,6 @@ def _person(row: Mapping[str, Any], k: int, root: Path) -> str:
 def render_report(rows: Sequence[Mapping[str, Any]], out_dir: str | os.PathLike[str],
                   title: str = "Body measurements") -> str:  # fmt: skip
     """The report's HTML text (see ``write_report``); picture paths are relative to ``out_dir``."""
-    from everybody.body.parts import PART_NAMES
-    from everybody.viz.overlays import PART_COLORS
-
     root = Path(out_dir)
     ok = [r for r in rows if r.get("status") == "ok"]
     failed = [r for r in rows if r.get("status") != "ok"]
@@ -260,6 +260,4 @@ def write_report(rows: Sequence[Mapping[str, Any]], out_dir: str | os.PathLike[s
     ``rows``: ``write_person_outputs``'s rows (failed items included); their picture paths are
     relative to ``out_dir``.
     """
-    from everybody.io_utils import atomic_write_text
-
     return atomic_write_text(Path(out_dir) / REPORT_NAME, render_report(rows, out_dir, title))
