@@ -8,6 +8,7 @@ must match it (``generate``). The sub-configs of the samplers (``ShapeConfig``, 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -64,14 +65,7 @@ class WideConfig:
             raise bad(
                 "framing_probs", f"expected {len(FRAMINGS)} non-negative weights ({', '.join(FRAMINGS)})"
             )
-        for name in ("focal_range", "box_margin_range", "fill_range"):
-            lo, hi = getattr(self, name)
-            if not 0 < lo <= hi:
-                raise bad(name, "expected 0 < lo <= hi")
-        if self.box_margin_range[0] < 1.0:
-            raise bad("box_margin_range", "expected a margin >= 1")
-        if self.fill_range[1] > 1.0:
-            raise bad("fill_range", "expected fractions <= 1")
+        _check_camera_ranges(self, bad)
         if self.min_depth_m <= 0:
             raise bad("min_depth_m", "expected > 0")
         self.occluder_config()
@@ -159,14 +153,7 @@ class SynthConfig:
             raise bad("mask_noise", "expected an integer radius >= 0 (pixels)")
         if self.mask_noise_block < 1:
             raise bad("mask_noise_block", "expected >= 1")
-        for name in ("focal_range", "box_margin_range", "fill_range"):
-            lo, hi = getattr(self, name)
-            if not 0 < lo <= hi:
-                raise bad(name, "expected 0 < lo <= hi")
-        if self.box_margin_range[0] < 1.0:
-            raise bad("box_margin_range", "expected a margin >= 1")
-        if self.fill_range[1] > 1.0:
-            raise bad("fill_range", "expected fractions <= 1")
+        _check_camera_ranges(self, bad)
         if self.bmi_train_max >= self.bmi_obese_min:
             raise bad("bmi_train_max", f"must be below bmi_obese_min ({self.bmi_obese_min})")
         if self.rasterizer not in ("fast", "exact"):
@@ -254,3 +241,16 @@ class SynthConfig:
         if split == "obese":
             return (self.bmi_obese_min, float("inf"))
         return (0.0, float("inf"))
+
+
+def _check_camera_ranges(cfg: Any, bad: Callable[[str, str], ValueError]) -> None:
+    """The camera ranges both configs share: focal, box margin and fill ranges are 0 < lo <= hi, the
+    margin grows the box (>= 1) and the fill is a fraction (<= 1); ``bad`` builds the error."""
+    for name in ("focal_range", "box_margin_range", "fill_range"):
+        lo, hi = getattr(cfg, name)
+        if not 0 < lo <= hi:
+            raise bad(name, "expected 0 < lo <= hi")
+    if cfg.box_margin_range[0] < 1.0:
+        raise bad("box_margin_range", "expected a margin >= 1")
+    if cfg.fill_range[1] > 1.0:
+        raise bad("fill_range", "expected fractions <= 1")

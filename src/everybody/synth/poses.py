@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import roma
 import torch
@@ -170,6 +171,17 @@ class PoseSampler:
     limits: dict[str, tuple[float, float]] = LIMITS
     sticky_family: bool = False  # sample_poses redraws a rejected pose in its first family
 
+    # the angles every family starts from, drawn in this order (degrees, uniform): trunk, then per side L, R
+    COMMON_RANGES: ClassVar[dict[str, tuple[float, float]]] = {
+        "spine_flex": (-8, 15), "spine_lat": (-8, 8), "spine_twist": (-15, 15), "neck_flex": (-15, 20),
+        "neck_lat": (-10, 10), "neck_twist": (-45, 45), "pelvis_pitch": (-5, 5), "pelvis_roll": (-4, 4),
+    }  # fmt: skip
+    COMMON_SIDE_RANGES: ClassVar[dict[str, tuple[float, float]]] = {
+        "clav_elev": (-3, 8), "clav_prot": (-8, 8), "arm_twist": (-35, 35), "elbow": (5, 70),
+        "forearm_twist": (-30, 30), "wrist_flex": (-35, 35), "wrist_dev": (-12, 15), "hip_twist": (-15, 15),
+        "ankle_flex": (-10, 15), "ankle_inv": (-8, 8),
+    }  # fmt: skip
+
     def __init__(self, model: torch.nn.Module, config: PoseConfig | None = None) -> None:
         self.config = config or PoseConfig(families=self.families)
         if tuple(self.config.families) != self.families:
@@ -271,23 +283,15 @@ class PoseSampler:
         return [self._standing(cur), self._walking(cur), self._sitting(cur), self._arms_raised(cur),
                 self._bending(cur)]  # fmt: skip
 
-    def _common(self, c: Cursor) -> dict[str, Tensor]:
-        p: dict[str, Tensor] = {
-            "spine_flex": c.U(-8, 15), "spine_lat": c.U(-8, 8), "spine_twist": c.U(-15, 15),
-            "neck_flex": c.U(-15, 20), "neck_lat": c.U(-10, 10), "neck_twist": c.U(-45, 45),
-            "pelvis_pitch": c.U(-5, 5), "pelvis_roll": c.U(-4, 4),
-        }  # fmt: skip
+    def _common_draw(self, c: Cursor) -> dict[str, Tensor]:
+        """The ``COMMON_RANGES`` and ``COMMON_SIDE_RANGES`` angles, drawn in table order."""
+        p = {k: c.U(lo, hi) for k, (lo, hi) in self.COMMON_RANGES.items()}
         for s in "LR":
-            p[f"clav_elev_{s}"] = c.U(-3, 8)
-            p[f"clav_prot_{s}"] = c.U(-8, 8)
-            p[f"arm_twist_{s}"] = c.U(-35, 35)
-            p[f"elbow_{s}"] = c.U(5, 70)
-            p[f"forearm_twist_{s}"] = c.U(-30, 30)
-            p[f"wrist_flex_{s}"] = c.U(-35, 35)
-            p[f"wrist_dev_{s}"] = c.U(-12, 15)
-            p[f"hip_twist_{s}"] = c.U(-15, 15)
-            p[f"ankle_flex_{s}"] = c.U(-10, 15)
-            p[f"ankle_inv_{s}"] = c.U(-8, 8)
+            p.update({f"{k}_{s}": c.U(lo, hi) for k, (lo, hi) in self.COMMON_SIDE_RANGES.items()})
+        return p
+
+    def _common(self, c: Cursor) -> dict[str, Tensor]:
+        p = self._common_draw(c)
         legs, arms = self._standing_legs(c), self._standing_arms(c)
         p.update(legs)
         p.update(arms)

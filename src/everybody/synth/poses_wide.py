@@ -95,7 +95,7 @@ of ``poses.py`` is used (family "fallback" in the summaries; rare).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
@@ -161,6 +161,17 @@ class WidePoseSampler(PoseSampler):
     num_uniforms = NUM_WIDE_POSE_UNIFORMS
     limits = WIDE_LIMITS
     sticky_family = True
+
+    # wider ranges of the same angles (drawn in the same order)
+    COMMON_RANGES: ClassVar[dict[str, tuple[float, float]]] = {
+        "spine_flex": (-10, 20), "spine_lat": (-12, 12), "spine_twist": (-25, 25), "neck_flex": (-25, 30),
+        "neck_lat": (-15, 15), "neck_twist": (-60, 60), "pelvis_pitch": (-6, 6), "pelvis_roll": (-6, 6),
+    }  # fmt: skip
+    COMMON_SIDE_RANGES: ClassVar[dict[str, tuple[float, float]]] = {
+        "clav_elev": (-3, 12), "clav_prot": (-10, 10), "arm_twist": (-40, 40), "elbow": (5, 90),
+        "forearm_twist": (-40, 40), "wrist_flex": (-45, 45), "wrist_dev": (-15, 20), "hip_twist": (-20, 20),
+        "ankle_flex": (-15, 20), "ankle_inv": (-10, 10),
+    }  # fmt: skip
 
     def __init__(self, model: torch.nn.Module, config: PoseConfig | None = None) -> None:
         cfg = config or PoseConfig(
@@ -289,22 +300,7 @@ class WidePoseSampler(PoseSampler):
                 self._kneeling(cur), self._arms_overhead(cur), self._arms_crossed(cur)]  # fmt: skip
 
     def _common(self, c: Cursor) -> dict[str, Tensor]:
-        p: dict[str, Tensor] = {
-            "spine_flex": c.U(-10, 20), "spine_lat": c.U(-12, 12), "spine_twist": c.U(-25, 25),
-            "neck_flex": c.U(-25, 30), "neck_lat": c.U(-15, 15), "neck_twist": c.U(-60, 60),
-            "pelvis_pitch": c.U(-6, 6), "pelvis_roll": c.U(-6, 6),
-        }  # fmt: skip
-        for s in "LR":
-            p[f"clav_elev_{s}"] = c.U(-3, 12)
-            p[f"clav_prot_{s}"] = c.U(-10, 10)
-            p[f"arm_twist_{s}"] = c.U(-40, 40)
-            p[f"elbow_{s}"] = c.U(5, 90)
-            p[f"forearm_twist_{s}"] = c.U(-40, 40)
-            p[f"wrist_flex_{s}"] = c.U(-45, 45)
-            p[f"wrist_dev_{s}"] = c.U(-15, 20)
-            p[f"hip_twist_{s}"] = c.U(-20, 20)
-            p[f"ankle_flex_{s}"] = c.U(-15, 20)
-            p[f"ankle_inv_{s}"] = c.U(-10, 10)
+        p = self._common_draw(c)
         p.update(self._standing_legs(c))
         sym = c.take() < 0.4
         fl, ab = c.U(-35, 60), c.U(5, 60)
