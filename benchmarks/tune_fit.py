@@ -1,7 +1,8 @@
 """Fit settings on a validation split: one fit + eval per named override set; prints JSON.
 
 Each override set changes the default ``FitConfig``: ``p_lr``, ``q_lr``, ``p_iters``, ``q_iters``,
-``sigma`` (L_shape blur, px^2), ``r_<field>`` (a ``SoftRenderConfig`` field of ``render.soft``, or a
+``sigma`` (L_shape blur, px^2), ``p_<field>`` (any other ``PStepConfig`` field: ``p_priors``,
+``p_camera_scale``, ``p_first_shape_loss``, ...), ``r_<field>`` (a ``SoftRenderConfig`` field of ``render.soft``, or a
 ``RenderSettings`` field), ``w_<term>`` (a ``LossWeights`` field) or any ``FitConfig`` field
 (``method``, ``shape_loss``, ``schedule``, ``mask_crop``, ...). This is how the README's tuning
 table was made (validation seeds 201 obese / 202 standard, never the test seeds):
@@ -34,6 +35,8 @@ def override(cfg, key: str, value):
         return replace(cfg, p_step=replace(cfg.p_step, iters=value))
     if key == "q_iters":
         return replace(cfg, q_step=replace(cfg.q_step, iters=value))
+    if key.startswith("p_") and hasattr(cfg.p_step, key[2:]):  # p_priors, p_camera_scale, p_first_shape_loss, ...
+        return replace(cfg, p_step=replace(cfg.p_step, **{key[2:]: value}))
     if key == "sigma":
         key = "r_sigma"
     if key.startswith("r_") and hasattr(cfg.render.soft, key[2:]):
@@ -71,7 +74,7 @@ def main() -> None:
             fit_dataset(args.data, out, cfg, regressor=net, batch_size=args.n, progress=False, limit=args.n)
             sec = (time.perf_counter() - t) / args.n
             mean = evaluate(out, args.data, progress=False)["mean"]
-            rows[name] = {k: mean[k] for k in ("mpjpe", "pa_mpjpe", "pve_t", "miou")} | {"sec_per_item": sec}
+            rows[name] = {k: mean[k] for k in ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_sc", "miou")} | {"sec_per_item": sec}
             print(json.dumps({name: rows[name]}), flush=True)
     print(json.dumps({"data": args.data, "n": args.n, "threads": args.threads, "results": rows}))
 

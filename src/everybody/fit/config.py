@@ -35,7 +35,8 @@ _PAPER: dict[str, Any] = {  # the supplement's settings, tuned for SPIN's ResNet
 PRESETS: dict[str, dict[str, Any]] = {
     # tuned for the shipped regressor and Anny on validation splits (seeds 201/202, 204/205)
     "anny": {
-        "p_step": PStepConfig(iters=20, lr=1e-4, trainable="head", shape_lr_scale=4.0),
+        "p_step": PStepConfig(iters=20, lr=1e-4, trainable="head", shape_lr_scale=4.0, priors=True, camera_scale=True,
+                              first_shape_loss=True),  # fmt: skip
         "q_step": QStepConfig(iters=20, lr=1e-2),
         "weights": LossWeights(),
         "render": _FIT_RENDER,

@@ -3,7 +3,9 @@
 Schedules are strings "kPmQ" (``fit.config.parse_schedule``) with k = m or k = m + 1, run P
 first and alternating:
 "1P1Q" = P, Q; "2P1Q" = P, Q, P; "5P4Q" = P, Q, P, Q, P, Q, P, Q, P (the paper's best).
-Each P-step after a Q-step adds ||Theta - Theta*||^2 towards that Q-step's result (Eq. 7).
+The first P-step minimises L_2D (Eq. 5; with L_shape too when ``PStepConfig.first_shape_loss``);
+each P-step after a Q-step adds ||Theta - Theta*||^2 towards that Q-step's result, and L_shape
+where masks exist (Eq. 7).
 The result is the last step's Theta. The schedule, the steps' settings and the L_shape switch
 are ``FitConfig``'s (``schedule``, ``p_step``, ``q_step``, ``shape_loss``).
 """
@@ -37,7 +39,8 @@ def omr(
     theta, terms = None, {}
     for step in parse_schedule(schedule):
         if step == "P":
-            theta, terms, opt = p_step(model, targets, objective, p_cfg, use_shape_loss, theta_star, opt)
+            shape = use_shape_loss and (theta_star is not None or p_cfg.first_shape_loss)
+            theta, terms, opt = p_step(model, targets, objective, p_cfg, shape, theta_star, opt)
         else:
             theta_star, terms = q_step(theta, targets, objective, q_cfg, use_shape_loss)
             theta = theta_star

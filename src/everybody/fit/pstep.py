@@ -38,6 +38,8 @@ from everybody.losses import camera_scale_positivity
 from everybody.regressor.model import LinearLayers
 from everybody.regressor.output import RegressorOutput
 
+DATA_TERMS = ("keypoints", "shape")  # L_2D and L_shape: the P-step's loss without ``PStepConfig.priors``
+
 
 @dataclass
 class PStepConfig:
@@ -48,12 +50,23 @@ class PStepConfig:
     computes the trunk once per batch, which is several times faster on a CPU.
     ``shape_lr_scale``: the steps of the output layer's rows that decode the shape
     (``ShapeRows``) are multiplied by this (1 = one lr for all weights, the paper).
+
+    The loss. The paper's P-steps minimise L_2D (EFT, Eq. 4; OMR's first P-step, Eq. 5), plus
+    ||Theta - Theta*||^2 after a Q-step (Eq. 7), plus L_shape where masks exist (the ``shape_loss``
+    switch of the fit). Three additions are named options, off by default (the equations):
+    ``priors`` adds the objective's pose and shape priors (and the truncation priors);
+    ``camera_scale`` adds a penalty on a non-positive weak-camera scale;
+    ``first_shape_loss`` lets OMR's first P-step use L_shape too (read by ``fit.omr``).
+    The ``anny`` preset turns all three on (``fit.config.PRESETS``; docs/methods.md).
     """
 
     iters: int = 20
     lr: float = 1e-6
     trainable: str = "all"
     shape_lr_scale: float = 1.0
+    priors: bool = False
+    camera_scale: bool = False
+    first_shape_loss: bool = False
 
 
 @runtime_checkable
@@ -350,7 +363,8 @@ def p_step(
 ) -> tuple[Theta, dict[str, Tensor], torch.optim.Optimizer]:
     """Fine-tune ``model``'s per-sample weights in place; returns Phi_alpha(I), its terms and the optimiser.
 
-    With ``theta_star`` (OMR's Eq. 7) the term ||Theta - Theta*||^2 is added. Passing the
+    The loss is ``PStepConfig``'s (L_2D [+ L_shape with ``use_shape_loss``] [+ priors] [+ camera
+    scale]); with ``theta_star`` (OMR's Eq. 7) the term ||Theta - Theta*||^2 is added. Passing the
     returned optimiser back keeps Adam's moments across the P-steps of one OMR schedule.
     """
     cfg = config or PStepConfig()
@@ -367,7 +381,9 @@ def p_step(
         pred = model(x)
         theta = predict_theta(pred, targets, crop)
         terms = objective.terms(theta.pose, theta.shape, theta.transl, targets, use_shape_loss)
-        total = objective.total(terms) + objective.weights.cam_scale * camera_scale_positivity(pred.cam[:, 0])
+        total = objective.total(terms if cfg.priors else {k: terms[k] for k in DATA_TERMS if k in terms})
+        if cfg.camera_scale:
+            total = total + objective.weights.cam_scale * camera_scale_positivity(pred.cam[:, 0])
         if theta_star is not None:
             total = total + objective.weights.theta * theta_distance(theta, theta_star)
         total.sum().backward()
