@@ -15,6 +15,7 @@ from PIL import Image, ImageDraw
 
 from everybody import render
 from everybody.body.parts import NUM_PARTS, SILHOUETTE
+from everybody.body.surface import vertex_normals
 from everybody.camera import project
 from everybody.io_utils import save_png_atomic
 
@@ -56,18 +57,6 @@ def draw_keypoints(
     return np.asarray(pil)
 
 
-def _shading_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """(N, 3) unit, area-weighted vertex normals of a mesh (N, 3) with faces (F, 3). Kept beside
-    ``body.surface.vertex_normals``, the same normals summed in another order (face by face here,
-    corner slot by corner slot there): swapping changes pixels of the sample photos' pictures."""
-    v = vertices.float()
-    f = faces.long().to(v.device)
-    tri = v[f]
-    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 x area
-    n = torch.zeros_like(v).index_add_(0, f.reshape(-1), fn.repeat_interleave(3, 0))
-    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-
-
 def shade_mesh(
     vertices_cam: torch.Tensor,
     K: torch.Tensor,
@@ -97,7 +86,7 @@ def shade_mesh(
     face_idx, bary = face_idx[0].reshape(-1), bary[0].float().reshape(-1, 3)
     hit = torch.nonzero(face_idx >= 0).squeeze(1)  # shade the covered pixels only
     fid = face_idx[hit]
-    vn = _shading_normals(v, f)
+    vn = vertex_normals(v, f)
     tri = f[fid]  # (P, 3) vertex ids
     b = bary[hit][..., None]
     n = (vn[tri] * b).sum(1)
