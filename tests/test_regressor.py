@@ -376,3 +376,33 @@ def test_default_checkpoint_small_and_finite():
         out = reg(x)
     assert all(torch.isfinite(v).all() for v in (out.pose6d, out.rotmat, out.pose, out.shape, out.cam))
     assert (out.cam[:, 0] > 0).all()
+
+
+def test_no_mask_regressor_ignores_masks(tiny_data, tmp_path):
+    """use_masks=False: the output does not depend on the part masks (the no-mask base network), and
+    ``TrainConfig.use_masks`` turns it on for a model initialised from a mask-seeing checkpoint."""
+    from dataclasses import replace
+
+    from everybody.regressor.model import without_masks
+
+    kp = torch.zeros(2, 17, 3)
+    kp[:, :, :2] = torch.rand(2, 17, 2) * 100
+    kp[:, :, 2] = 2
+    lab = torch.randint(0, 7, (2, 100, 100), dtype=torch.uint8)
+    boxes = torch.tensor([[50.0, 50.0, 100.0]]).expand(2, 3)
+    x = regressor.encode_proxy(kp, lab, boxes, SMALL.crop_size, 2.0)
+    x0 = regressor.encode_proxy(kp, None, boxes, SMALL.crop_size, 2.0)
+    assert torch.equal(without_masks(x), x0)
+    torch.manual_seed(0)
+    seeing = small_regressor().eval()
+    blind = Regressor(replace(SMALL, use_masks=False)).eval()
+    blind.load_state_dict(seeing.state_dict())
+    with torch.no_grad():
+        assert not torch.allclose(seeing(x).shape, seeing(x0).shape)
+        assert torch.equal(blind(x).shape, blind(x0).shape) and torch.equal(blind(x).pose, seeing(x0).pose)
+    init = tmp_path / "init.pt"
+    torch.save({"format": "everybody-regressor/1", "config": regressor.model.config_dict(SMALL), "model": seeing.state_dict()}, init)
+    cfg = regressor.TrainConfig(data=(str(tiny_data / "gt"),), out=str(tmp_path / "blind.pt"), init=str(init), use_masks=False,
+                                epochs=1, batch_size=4, max_steps=1, body_batch=4, progress=False, num_workers=1)  # fmt: skip
+    ck = torch.load(regressor.train(cfg), weights_only=True)
+    assert ck["config"]["use_masks"] is False

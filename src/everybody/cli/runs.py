@@ -26,6 +26,8 @@ def train(
     max_label_loss: str = typer.Option(None, "--max-label-loss", help="drop the mesh labels (datasets with a "
                                        "labels.json from everybody label) whose label_loss exceeds X, or with pNN "
                                        "those above the NN-th percentile of their dataset (e.g. p90)"),
+    masks: bool = typer.Option(None, "--masks/--no-masks", help="a new or --init model sees the part masks, or "
+                               "never does (keypoint heatmaps only); default: as the architecture / --init has it"),
     device: str = typer.Option("cpu"),
 ) -> None:
     """Train (or retrain) the proxy-input regressor on dataset directories."""
@@ -50,7 +52,7 @@ def train(
     names = {f.name for f in fields(TrainConfig)}
     over = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed, "device": device, "resume": resume,
             "init": init, "time_limit_s": time_limit,
-            "max_steps": max_steps, "max_label_loss": max_label_loss}
+            "max_steps": max_steps, "max_label_loss": max_label_loss, "use_masks": masks}
     try:
         cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None and k in names})
         path = run_train(cfg)

@@ -59,7 +59,9 @@ class RegressorConfig:
     head_channels: 1x1 reduction before flattening the final (S/32)^2 map; feature_dim / hidden_dim:
     feature and IEF hidden sizes; n_iter: IEF iterations; proxy_features: also feed the head explicit
     statistics of the proxy (``proxy_statistics``: soft-argmax keypoints, part-mask moments) through a
-    ``proxy_feature_dim`` fc layer; body_model: id of the body model whose
+    ``proxy_feature_dim`` fc layer; use_masks: False makes a network that never sees the part masks
+    (their proxy channels are zeroed inside ``trunk``, as for an item without a mask: keypoint heatmaps
+    only, the no-mask base of the paper's Table 2 protocol); body_model: id of the body model whose
     parameters are predicted ("anny-<version>/<topology>"; parameters transfer across Anny topologies);
     num_joints / shape_names: its pose joints and shape parameters.
     """
@@ -77,6 +79,7 @@ class RegressorConfig:
     n_iter: int = 3
     proxy_features: bool = True
     proxy_feature_dim: int = 128
+    use_masks: bool = True
     body_model: str = "anny-0.6.2/anny"
     num_joints: int = 22
     shape_names: tuple[str, ...] = ("gender", "age", "muscle", "weight", "height", "proportions")
@@ -127,6 +130,14 @@ class RegressorConfig:
 
 
 NUM_PROXY_STATS = NUM_HEATMAPS * 3 + NUM_MASK_CHANNELS * 6
+
+
+def without_masks(x: Tensor) -> Tensor:
+    """The proxy (B, C, S, S) with its mask channels (background + parts) zeroed: what ``encode_proxy``
+    gives an item without a mask."""
+    keep = torch.ones(x.shape[1], dtype=x.dtype, device=x.device)
+    keep[NUM_HEATMAPS : NUM_HEATMAPS + NUM_MASK_CHANNELS] = 0
+    return x * keep[:, None, None]
 
 
 def proxy_statistics(x: Tensor, sigma: float) -> Tensor:
@@ -260,6 +271,8 @@ class Regressor(nn.Module):
         """Input-dependent part without trainable head layers: x (B, C, S, S) -> (B, D) = flattened
         trunk feature maps [+ proxy statistics]; ``forward(x) == head(trunk(x))``."""
         bb = self.backbone
+        if not self.config.use_masks:
+            x = without_masks(x)
         maps = bb.reduce(bb.stages(bb.stem(x))).flatten(1)
         if self.geo is None:
             return maps

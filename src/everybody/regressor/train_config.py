@@ -52,7 +52,9 @@ class TrainConfig:
     max_label_loss: drop the mesh labels whose ``label_loss`` exceeds this number, or with "pNN" those
     above the NN-th percentile of their dataset (datasets with an ``everybody label`` labels.json, see
     ``everybody.fit.labels``); checkpoint_every: steps between checkpoints (and at each epoch end);
-    regressor: architecture of a new model (a resumed run keeps the checkpoint's); progress: tqdm bar; log_file: also append one
+    regressor: architecture of a new model (a resumed run keeps the checkpoint's); use_masks: None keeps the
+    architecture's (``regressor``'s or the ``init`` checkpoint's), False / True sets ``RegressorConfig.use_masks`` of
+    a new or initialised model (False: a network that never sees part masks); progress: tqdm bar; log_file: also append one
     JSON line per ``log_every`` steps there.
     """
 
@@ -86,6 +88,7 @@ class TrainConfig:
     progress: bool = True
     weights: TrainLossWeights = field(default_factory=TrainLossWeights)
     regressor: RegressorConfig = field(default_factory=RegressorConfig)
+    use_masks: bool | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.data, (str, os.PathLike)):

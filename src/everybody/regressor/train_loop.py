@@ -85,6 +85,8 @@ def train(cfg: TrainConfig) -> Path:
         rcfg, init_state = init_reg.config, init_reg.state_dict()
     elif ckpt is None:  # parameters refer to the Anny version in use (they hold for every Anny topology)
         rcfg = replace(cfg.regressor, body_model=f"{body.id.split('/')[0]}/anny")
+    if ckpt is None and cfg.use_masks is not None:
+        rcfg = replace(rcfg, use_masks=cfg.use_masks)
     t0 = time.time()
     data = load_train_data(cfg.data, rcfg, body, cfg.max_items, cfg.num_workers, cfg.max_label_loss)
     load_s = time.time() - t0
