@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -30,3 +31,25 @@ def test_plot_with_rejects_other_json(tmp_path):
     assert r.exit_code == 2 and "bad.json" in r.output and "methods" in r.output
     r = CliRunner().invoke(app, ["benchmark", "--study", "iterations", "--plot", str(tmp_path / "f.png")])
     assert r.exit_code == 2 and "Figure 4" in r.output
+
+
+def test_iterations_protocols_tiny(tmp_path):
+    """--study iterations is the paper's no-mask protocol (no L_shape, the base network blind to the
+    masks); --shape-loss is the variant with masks. Tiny split, 1 iteration per step."""
+    from dataclasses import replace
+
+    from everybody.benchmark import run_benchmark
+    from everybody.fit.config import FitConfig
+
+    base = FitConfig()
+    base = replace(base, p_step=replace(base.p_step, iters=1), q_step=replace(base.q_step, iters=1))
+    kw = dict(split="standard", n=2, seed=3, study="iterations", base=base, root=tmp_path, progress=False,
+              methods=["regressor", "omr-1P1Q"], batch_size=2)  # fmt: skip
+    blind = run_benchmark(**kw)
+    seeing = run_benchmark(**kw, shape_loss=True)
+    assert blind["protocol"] == "no masks" and not blind["base"]["sees_masks"] and blind["base"]["trained_with_masks"]
+    assert seeing["protocol"] == "masks" and seeing["base"]["sees_masks"]
+    # the regressor row differs only through the hidden masks
+    assert blind["methods"]["regressor"]["pa_mpjpe"] != seeing["methods"]["regressor"]["pa_mpjpe"]
+    with pytest.raises(ValueError, match="study"):
+        run_benchmark(split="standard", n=2, study="bogus", root=tmp_path)

@@ -40,7 +40,7 @@ TABLE1: tuple[tuple[str, str, bool, dict], ...] = (
     ("omr", "omr", False, {}),
     ("omr+shape", "omr", True, {}),
 )
-TABLE2_SHAPE: tuple[tuple[str, str, bool, dict], ...] = (  # Table 2's iterations, with L_shape
+TABLE2_SHAPE: tuple[tuple[str, str, bool, dict], ...] = (  # Table 2's iterations, with L_shape (the masks variant)
     ("regressor", "regressor", False, {}),
     ("smplify-20", "smplify", True, {"q_iters": 20}),
     ("smplify-100", "smplify", True, {"q_iters": 100}),
@@ -49,6 +49,8 @@ TABLE2_SHAPE: tuple[tuple[str, str, bool, dict], ...] = (  # Table 2's iteration
     ("omr-1P1Q", "omr", True, {"schedule": "1P1Q"}),
     ("omr-5P4Q", "omr", True, {"schedule": "5P4Q"}),
 )
+# the paper's Table 2 protocol (Human3.6M: no part masks): the same rows without L_shape
+TABLE2: tuple[tuple[str, str, bool, dict], ...] = tuple((lab, m, False, over) for lab, m, _, over in TABLE2_SHAPE)
 TABLE_KEYS = ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_sc", "pve_t_torso", "pve_t_legs", "pve_t_arms", "pve_t_head",
               "miou")  # fmt: skip
 # per-item percentiles reported beside the means (benchmark rows: "<key>_median", "<key>_p90")
@@ -92,14 +94,28 @@ def run_benchmark(
     progress: bool = True,
     methods: list[str] | None = None,
     poses: str = "standard",
+    shape_loss: bool = False,
+    checkpoint: str | Path | None = None,
 ) -> dict:
-    """Run every method of Table 1 (``study="methods"``) or Table 2 (``"iterations"``, with L_shape) and evaluate
-    on a ``poses`` ("standard" | "wide") split."""
-    rows = TABLE1 if study == "methods" else TABLE2_SHAPE
+    """Run every method of Table 1 (``study="methods"``) or Table 2 (``"iterations"``) and evaluate on a
+    ``poses`` ("standard" | "wide") split, every method from the regressor ``checkpoint`` (None: the
+    shipped one).
+
+    Table 2 follows the paper's protocol by default (Human3.6M has no part masks): no L_shape in any
+    row, and a base network that sees no masks (``RegressorConfig.use_masks=False``: the checkpoint's
+    own setting when it is a no-mask network, else its mask channels are hidden). ``shape_loss=True``
+    is the variant with masks (every fitting row with L_shape, the network seeing the masks)."""
+    if study not in ("methods", "iterations"):
+        raise ValueError(f"study {study!r}: expected 'methods' or 'iterations'")
+    no_masks = study == "iterations" and not shape_loss
+    rows = TABLE1 if study == "methods" else TABLE2 if no_masks else TABLE2_SHAPE
     if methods:
         rows = tuple(r for r in rows if r[0] in methods)
     data = dataset_dir(split, n, seed, root, poses=poses)
-    net = reg.load_default(device=device)
+    net = reg.load(checkpoint, device=device) if checkpoint is not None else reg.load_default(device=device)
+    base_masks = net.config.use_masks
+    if no_masks:
+        net.config = replace(net.config, use_masks=False)
     base = base or FitConfig()
     results: dict[str, dict] = {}
     for label, method, shape, over in rows:
@@ -116,7 +132,11 @@ def run_benchmark(
         row["sec_per_item"] = wall / max(n, 1)
         row["failures"] = len(ev["failures"])
         results[label] = row
-    return {"split": split, "poses": poses, "n": n, "seed": seed, "study": study, "methods": results}
+    protocol = "no masks" if no_masks else "masks"
+    return {"split": split, "poses": poses, "n": n, "seed": seed, "study": study, "protocol": protocol,
+            "base": {"checkpoint": str(checkpoint) if checkpoint is not None else "shipped", "sees_masks": net.config.use_masks,
+                     "trained_with_masks": base_masks},
+            "methods": results}  # fmt: skip
 
 
 def _percentiles(items: list[dict]) -> dict[str, float | None]:
@@ -136,7 +156,10 @@ def format_benchmark(res: dict) -> str:
     width = {k: max(13, len(k) + 2) for k in keys}
     head = f"{'method':<15}" + "".join(f"{k:>{width[k]}}" for k in keys)
     poses = res.get("poses", "standard")
-    lines = [f"split={res['split']} poses={poses} n={res['n']} seed={res['seed']}", head, "-" * len(head)]
+    title = f"split={res['split']} poses={poses} n={res['n']} seed={res['seed']}"
+    if res.get("study") == "iterations":
+        title += f" protocol={res.get('protocol', 'masks')}"
+    lines = [title, head, "-" * len(head)]
     for label, row in res["methods"].items():
         cells = []
         for k in keys:
@@ -187,7 +210,6 @@ def save_json(res: dict, path: Path) -> None:
 # ------------------------------------------------------------------------------------------ real data
 
 # Table 2 of the paper (Human3.6M, no part masks: no L_shape): iterations per step 20 vs 100.
-TABLE2: tuple[tuple[str, str, bool, dict], ...] = tuple((lab, m, False, over) for lab, m, _, over in TABLE2_SHAPE)
 REAL_TABLES: dict[str, tuple[tuple[str, str, bool, dict], ...]] = {"ssp3d": TABLE1, "h36m": TABLE2}
 REAL_KEYS: dict[str, tuple[str, ...]] = {
     "ssp3d": ("pve_t", "pve_t_torso", "pve_t_legs", "pve_t_arms", "pve_t_head", "pa_mpjpe", "mpjpe", "fb_acc"),

@@ -101,7 +101,10 @@ def benchmark(
     split: str = typer.Option("obese", help="obese | standard"),
     n: int = typer.Option(100, help="items"),
     seed: int = typer.Option(1, help="dataset seed (test seeds: 1 obese, 2 standard)"),
-    study: str = typer.Option("methods", help="methods (Table 1) | iterations (Table 2)"),
+    study: str = typer.Option("methods", help="methods (Table 1) | iterations (Table 2: the paper's protocol, no "
+                              "masks anywhere, unless --shape-loss)"),
+    shape_loss: bool = typer.Option(False, "--shape-loss", help="--study iterations: the variant with masks (L_shape "
+                                    "in every fitting row, the base network sees the masks)"),
     batch: int = typer.Option(32),
     as_json: bool = typer.Option(False, "--json", help="print JSON"),
     device: str = typer.Option("cpu"),
@@ -118,7 +121,8 @@ def benchmark(
     pose_prior: str = typer.Option("auto", "--pose-prior", help="--dataset: auto (l2) | l2 | vposer | gmm"),
     vposer_path: Path = typer.Option(None, "--vposer-path", help="--pose-prior vposer: VPoser v2 folder or .ckpt"),
     gmm_path: Path = typer.Option(None, "--gmm-path", help="--pose-prior gmm: SMPLify's gmm_08.pkl"),
-    checkpoint: Path = typer.Option(None, help="--dataset: SPIN-layout checkpoint (the base network)"),
+    checkpoint: Path = typer.Option(None, help="the base network: a regressor checkpoint of this project (default "
+                                    "the shipped one); with --dataset a SPIN-layout checkpoint"),
     plot: Path = typer.Option(None, "--plot", help="write the paper's Figure 4 (MPJPE against PVE-T) as a PNG"),
     plot_with: list[Path] = typer.Option(None, "--plot-with",
                                          help="--plot: also draw the methods of these saved `--json` results "
@@ -144,9 +148,14 @@ def benchmark(
     others = [_read_results(p) for p in plot_with or []]
     if plot is not None and study != "methods":
         fail(ValueError("--plot: Figure 4 plots the methods study (--study methods)"))
+    if shape_loss and study != "iterations":
+        fail(ValueError("--shape-loss: only for --study iterations (Table 1 has rows with and without L_shape)"))
+    if checkpoint is not None and not checkpoint.is_file():
+        fail(ValueError(f"--checkpoint {checkpoint}: file not found"))
     try:
         res = run_benchmark(
-            split, n, seed, study=study, batch_size=batch, device=device, progress=not as_json, poses=poses
+            split, n, seed, study=study, batch_size=batch, device=device, progress=not as_json, poses=poses,
+            shape_loss=shape_loss, checkpoint=checkpoint,
         )
         if plot is not None:
             plot_figure4([res, *others], plot)
