@@ -53,7 +53,9 @@ stream) for up to ``max_rounds`` rounds, then falls back to a conservative stand
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import ClassVar
 
 import roma
@@ -61,6 +63,7 @@ import torch
 from torch import Tensor
 
 from everybody.body.base import BodyOutput
+from everybody.body.parts import NUM_PARTS
 from everybody.body.surface import vertex_normals
 from everybody.synth.pose_geometry import (
     DEG,
@@ -93,6 +96,11 @@ __all__ = [
 FAMILIES: tuple[str, ...] = ("standing", "walking", "sitting", "arms_raised", "bending")
 NUM_POSE_UNIFORMS = 160  # uniforms consumed per candidate pose (fixed layout, see Cursor)
 NUM_VIEW_UNIFORMS = 3
+
+
+# bone-name keys of the limb ends tested for self-intersection (``_intersection_sets``)
+ARM_KEYS = ("lowerarm", "wrist", "finger", "metacarpal")
+LEG_KEYS = ("lowerleg", "foot", "toe")
 
 
 @dataclass
@@ -230,25 +238,21 @@ class PoseSampler:
         t, s = self.d_thigh, self.d_shin
         self.knee_ref = torch.rad2deg(torch.atan2(s[1], -s[2]) - torch.atan2(t[1], -t[2]))
 
+    def _collision_sources(self) -> tuple[Callable[[str, tuple[str, ...], int], Tensor], list[Tensor]]:
+        """``query(side, bone keys, stride)``: every stride-th vertex of that side's bones whose names
+        contain a key; and the vertex ids of each of the six parts (``body.parts`` order)."""
+        query = partial(side_vertices, dominant_bone_names(self.model.raw))
+        parts = self.model.vertex_parts
+        return query, [torch.nonzero(parts == k)[:, 0] for k in range(NUM_PARTS)]
+
     def _intersection_sets(self) -> None:
-        m = self.model
-        names = dominant_bone_names(m.raw)
-
-        def query(side: str, keys: tuple[str, ...], stride: int) -> Tensor:
-            return side_vertices(names, side, keys, stride)
-
-        arm_keys = ("lowerarm", "wrist", "finger", "metacarpal")
-        leg_keys = ("lowerleg", "foot", "toe")
-        parts = m.vertex_parts
-        torso = torch.nonzero(parts == 1)[:, 0]
-        leg_l = torch.nonzero(parts == 4)[:, 0]
-        leg_r = torch.nonzero(parts == 5)[:, 0]
+        query, (_, torso, _, _, leg_l, leg_r) = self._collision_sources()
         arm_targets = torch.cat([torso[::2], leg_l[::4], leg_r[::4]])
         self._tests = [
-            (query("L", arm_keys, 16), arm_targets),
-            (query("R", arm_keys, 16), arm_targets),
-            (query("L", leg_keys, 8), leg_r[::2]),
-            (query("R", leg_keys, 8), leg_l[::2]),
+            (query("L", ARM_KEYS, 16), arm_targets),
+            (query("R", ARM_KEYS, 16), arm_targets),
+            (query("L", LEG_KEYS, 8), leg_r[::2]),
+            (query("R", LEG_KEYS, 8), leg_l[::2]),
         ]
 
     # -- sampling ----------------------------------------------------------------------------

@@ -105,11 +105,9 @@ from everybody.synth.pose_geometry import (
     Cursor,
     dir_elev_plane,
     dir_flex_abd,
-    dominant_bone_names,
     dominant_bones,
-    side_vertices,
 )
-from everybody.synth.poses import LIMITS, PoseConfig, PoseSampler
+from everybody.synth.poses import ARM_KEYS, LEG_KEYS, LIMITS, PoseConfig, PoseSampler
 
 __all__ = [
     "WIDE_FAMILIES",
@@ -185,27 +183,13 @@ class WidePoseSampler(PoseSampler):
 
     # -- self-intersection sets ----------------------------------------------------------------
     def _intersection_sets(self) -> None:
-        m = self.model
-        names = dominant_bone_names(m.raw)
-
-        def query(side: str, keys: tuple[str, ...], stride: int) -> Tensor:
-            return side_vertices(names, side, keys, stride)
-
-        arm_keys = ("lowerarm", "wrist", "finger", "metacarpal")
-        leg_keys = ("lowerleg", "foot", "toe")
-        parts = m.vertex_parts
-        head = torch.nonzero(parts == 0)[:, 0]
-        torso = torch.nonzero(parts == 1)[:, 0]
-        arm_l = torch.nonzero(parts == 2)[:, 0]
-        arm_r = torch.nonzero(parts == 3)[:, 0]
-        leg_l = torch.nonzero(parts == 4)[:, 0]
-        leg_r = torch.nonzero(parts == 5)[:, 0]
+        query, (head, torso, arm_l, arm_r, leg_l, leg_r) = self._collision_sources()
         body = torch.cat([torso[::2], leg_l[::4], leg_r[::4], head[::4]])
         self._tests = [
-            (query("L", arm_keys, 16), torch.cat([body, arm_r[::3]])),
-            (query("R", arm_keys, 16), torch.cat([body, arm_l[::3]])),
-            (query("L", leg_keys, 8), torch.cat([leg_r[::2], torso[::2]])),
-            (query("R", leg_keys, 8), torch.cat([leg_l[::2], torso[::2]])),
+            (query("L", ARM_KEYS, 16), torch.cat([body, arm_r[::3]])),
+            (query("R", ARM_KEYS, 16), torch.cat([body, arm_l[::3]])),
+            (query("L", LEG_KEYS, 8), torch.cat([leg_r[::2], torso[::2]])),
+            (query("R", LEG_KEYS, 8), torch.cat([leg_l[::2], torso[::2]])),
             (query("L", ("upperleg",), 6), query("R", ("upperleg",), 2)),
         ]
 
