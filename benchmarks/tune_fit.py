@@ -1,8 +1,8 @@
 """Fit settings on a validation split: one fit + eval per named override set; prints JSON.
 
-Each override set changes the default ``FitConfig``: ``p_lr``, ``q_lr``, ``p_iters``, ``q_iters``,
-``sigma`` (L_shape blur, px^2), ``p_<field>`` (any other ``PStepConfig`` field: ``p_priors``,
-``p_camera_scale``, ``p_first_shape_loss``, ...), ``r_<field>`` (a ``SoftRenderConfig`` field of ``render.soft``, or a
+Each override set changes the default ``FitConfig``: ``p_<field>`` / ``q_<field>`` (a ``PStepConfig`` /
+``QStepConfig`` field: ``p_lr``, ``p_iters``, ``p_shape_lr_scale``, ``p_priors``, ``p_camera_scale``,
+``p_first_shape_loss``, ``q_lr``, ``q_iters``, ...), ``sigma`` (L_shape blur, px^2), ``r_<field>`` (a ``SoftRenderConfig`` field of ``render.soft``, or a
 ``RenderSettings`` field), ``w_<term>`` (a ``LossWeights`` field) or any ``FitConfig`` field
 (``method``, ``shape_loss``, ``schedule``, ``mask_crop``, ...). This is how the README's tuning
 table was made (validation seeds 201 obese / 202 standard, never the test seeds):
@@ -25,18 +25,9 @@ import torch
 
 def override(cfg, key: str, value):
     """FitConfig with one override applied (see the module docstring for the keys)."""
-    if key == "p_lr":
-        return replace(cfg, p_step=replace(cfg.p_step, lr=value))
-    if key == "p_shape_lr_scale":
-        return replace(cfg, p_step=replace(cfg.p_step, shape_lr_scale=value))
-    if key == "q_lr":
-        return replace(cfg, q_step=replace(cfg.q_step, lr=value))
-    if key == "p_iters":
-        return replace(cfg, p_step=replace(cfg.p_step, iters=value))
-    if key == "q_iters":
-        return replace(cfg, q_step=replace(cfg.q_step, iters=value))
-    if key.startswith("p_") and hasattr(cfg.p_step, key[2:]):  # p_priors, p_camera_scale, p_first_shape_loss, ...
-        return replace(cfg, p_step=replace(cfg.p_step, **{key[2:]: value}))
+    for prefix, step in (("p_", "p_step"), ("q_", "q_step")):  # p_lr, p_iters, p_priors, q_lr, q_iters, ...
+        if key.startswith(prefix) and hasattr(getattr(cfg, step), key[2:]):
+            return replace(cfg, **{step: replace(getattr(cfg, step), **{key[2:]: value})})
     if key == "sigma":
         key = "r_sigma"
     if key.startswith("r_") and hasattr(cfg.render.soft, key[2:]):

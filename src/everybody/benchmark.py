@@ -111,8 +111,8 @@ def run_benchmark(
     rows = TABLE1 if study == "methods" else TABLE2 if no_masks else TABLE2_SHAPE
     if methods:
         rows = tuple(r for r in rows if r[0] in methods)
-    data = dataset_dir(split, n, seed, root, poses=poses)
     net = reg.load(checkpoint, device=device) if checkpoint is not None else reg.load_default(device=device)
+    data = dataset_dir(split, n, seed, root, poses=poses)
     base_masks = net.config.use_masks
     if no_masks:
         net.config = replace(net.config, use_masks=False)

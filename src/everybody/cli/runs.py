@@ -150,8 +150,6 @@ def benchmark(
         fail(ValueError("--plot: Figure 4 plots the methods study (--study methods)"))
     if shape_loss and study != "iterations":
         fail(ValueError("--shape-loss: only for --study iterations (Table 1 has rows with and without L_shape)"))
-    if checkpoint is not None and not checkpoint.is_file():
-        fail(ValueError(f"--checkpoint {checkpoint}: file not found"))
     try:
         res = run_benchmark(
             split, n, seed, study=study, batch_size=batch, device=device, progress=not as_json, poses=poses,

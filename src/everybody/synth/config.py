@@ -185,26 +185,19 @@ class SynthConfig:
         )
 
     def pose_config(self) -> PoseConfig:
-        if self.poses == "wide":
-            w = self.wide
-            return PoseConfig(
-                family_weights=tuple(w.family_weights),
-                yaw_range=tuple(self.yaw_range),
-                pitch_max=w.pitch_max,
-                roll_max=w.roll_max,
-                penetration_tol_m=self.penetration_tol_m,
-                min_penetrating_points=self.min_penetrating_points,
-                max_rounds=w.pose_max_rounds,
-                families=WIDE_FAMILIES,
-            )
+        """The pose sampler's settings: the family mix, view tilt and rejection rounds come from
+        ``wide`` for the wide world, from this config otherwise."""
+        wide = self.poses == "wide"
+        src: Any = self.wide if wide else self
         return PoseConfig(
-            family_weights=tuple(self.family_weights),
+            family_weights=tuple(src.family_weights),
             yaw_range=tuple(self.yaw_range),
-            pitch_max=self.pitch_max,
-            roll_max=self.roll_max,
+            pitch_max=src.pitch_max,
+            roll_max=src.roll_max,
             penetration_tol_m=self.penetration_tol_m,
             min_penetrating_points=self.min_penetrating_points,
-            max_rounds=self.pose_max_rounds,
+            max_rounds=src.pose_max_rounds,
+            **({"families": WIDE_FAMILIES} if wide else {}),
         )
 
     def shading_config(self) -> ShadingConfig:
