@@ -1,10 +1,13 @@
 """Make a large 2D-only pool with hidden ground truth, and (``--label``) label it in one run.
 
-The pool mixes the two test distributions' generators from their own seeds (never a test or
-validation seed): ``obese`` (BMI >= 30) and ``standard`` (the training distribution), the same
-pose families, views and annotation noise, interleaved so that every shard holds both:
+The pool mixes the test distributions' generators from their own seeds (never a test or
+validation seed): ``obese`` (BMI >= 30) and ``standard`` (the training distribution) bodies, each
+with the test splits' pose families, views and annotation noise and, for ``--wide-fraction`` of
+the items, the wide world's (``poses="wide"``: sport, dance, sitting, kneeling, back views,
+camera roll and pitch, close-ups, occluders), interleaved so that every shard holds all four:
 
-* ``OUT/work/obese``, ``OUT/work/standard``: the synthetic splits (``everybody synth``), with gt/;
+* ``OUT/work/<source>`` (``obese``, ``standard``, ``obese-wide``, ``standard-wide``): the
+  synthetic splits (``everybody synth``), with gt/; pool stems are ``<source>_<index>``;
 * ``OUT/pool``: annotations.json, images/ and masks/ only (what ``everybody label`` sees);
 * ``OUT/pool_gt``: the same items with masks/ and gt/ (the hidden truth, for ``everybody eval``).
 
@@ -29,7 +32,9 @@ import shutil
 import time
 from pathlib import Path
 
-SEEDS = {"obese": 610, "standard": 611}  # tests use 1 / 2, validation 201-205, README's pool 500
+# tests use 1 / 2, validation 201-205, README's pool 500, training 0 / 10
+SEEDS = {"obese": 610, "standard": 611, "obese-wide": 612, "standard-wide": 613}
+SOURCES = tuple(SEEDS)  # interleaving order
 
 
 def _link(src: Path, dst: Path) -> None:
@@ -43,34 +48,51 @@ def _link(src: Path, dst: Path) -> None:
         shutil.copyfile(src, dst)
 
 
-def make_pool(out: Path, n: int, obese_fraction: float, size: int, batch: int) -> dict:
-    """Generate both splits and write ``out/pool`` and ``out/pool_gt`` (resumable); returns the make-up."""
+def _counts(n: int, obese_fraction: float, wide_fraction: float) -> dict[str, int]:
+    """Items per source: ``obese_fraction`` of the bodies obese, ``wide_fraction`` of each wide."""
+    bodies = {"obese": round(n * obese_fraction), "standard": n - round(n * obese_fraction)}
+    out = {}
+    for split, k in bodies.items():
+        out[split + "-wide"] = round(k * wide_fraction)
+        out[split] = k - out[split + "-wide"]
+    return {s: out[s] for s in SOURCES}
+
+
+def make_pool(out: Path, n: int, obese_fraction: float, size: int, batch: int, wide_fraction: float = 0.5) -> dict:
+    """Generate every source and write ``out/pool`` and ``out/pool_gt`` (resumable); returns the make-up."""
+    from dataclasses import replace
+
     from everybody.data import Dataset, DatasetWriter
     from everybody.synth import SynthConfig, generate
 
-    counts = {"obese": round(n * obese_fraction), "standard": n - round(n * obese_fraction)}
-    cfg = SynthConfig(image_size=size, batch_size=batch)
+    counts = _counts(n, obese_fraction, wide_fraction)
+    base = SynthConfig(image_size=size, batch_size=batch)
     src = {}
-    for split, k in counts.items():
-        d = out / "work" / split
-        generate(d, split=split, n=k, seed=SEEDS[split], config=cfg, progress=True)
-        src[split] = Dataset(d)
-    order = []  # interleaved: obese_0, standard_0, obese_1, ...
+    for source, k in counts.items():
+        if k == 0:
+            continue
+        split, _, wide = source.partition("-")
+        d = out / "work" / source
+        generate(d, split=split, n=k, seed=SEEDS[source], config=replace(base, poses="wide" if wide else "standard"),
+                 progress=True)  # fmt: skip
+        src[source] = Dataset(d)
+    order = []  # interleaved: obese_0, standard_0, obese-wide_0, standard-wide_0, obese_1, ...
     for j in range(max(counts.values())):
-        order += [(split, j) for split in ("obese", "standard") if j < counts[split]]
+        order += [(source, j) for source in SOURCES if j < counts[source]]
     pool_w, gt_w = DatasetWriter(out / "pool"), DatasetWriter(out / "pool_gt")
     done = pool_w.done_stems() & gt_w.done_stems()
     try:
-        for split, j in order:
-            ds = src[split]
+        for source, j in order:
+            ds = src[source]
             it = ds.item(j)
-            if it.stem in done:
+            stem = f"{source}_{j:06d}"
+            if stem in done:
                 continue
             mask = ds.load_mask(j)[0]
-            pool_w.add(it.stem, it.keypoints, it.bbox, it.width, it.height, K=it.K,
+            pool_w.add(stem, it.keypoints, it.bbox, it.width, it.height, K=it.K,
                        image=ds.image_path(j).read_bytes(), mask=mask, replace=True)  # fmt: skip
-            gt_w.add(it.stem, it.keypoints, it.bbox, it.width, it.height, K=it.K, mask=mask, replace=True)
-            _link(ds.gt_path(j), out / "pool_gt" / "gt" / f"{it.stem}.npz")
+            gt_w.add(stem, it.keypoints, it.bbox, it.width, it.height, K=it.K, mask=mask, replace=True)
+            _link(ds.gt_path(j), out / "pool_gt" / "gt" / f"{stem}.npz")
             if len(pool_w) % 500 == 0:
                 pool_w.flush()
                 gt_w.flush()
@@ -78,7 +100,7 @@ def make_pool(out: Path, n: int, obese_fraction: float, size: int, batch: int) -
         pool_w.close()
         gt_w.close()
     bmi = {s: [float(ds.load_gt(i)["anthropometry"]["bmi"]) for i in range(min(len(ds), 200))] for s, ds in src.items()}
-    return {"n": len(order), "counts": counts, "seeds": SEEDS, "size": size,
+    return {"n": len(order), "counts": counts, "seeds": {s: SEEDS[s] for s in src}, "size": size,
             "bmi_first_200": {s: {"min": min(v), "max": max(v)} for s, v in bmi.items() if v},
             "pool": str(out / "pool"), "pool_gt": str(out / "pool_gt")}  # fmt: skip
 
@@ -104,9 +126,11 @@ def label_and_score(out: Path, workers: int | None, batch: int, schedule: str, i
     res = evaluate(out / "labels" / "fits", out / "pool_gt", progress=False)
     keys = ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_sc")
     per_split = {}
-    for split in ("obese", "standard"):
-        rows = [r for r in res["items"] if str(r.get("stem", "")).startswith(split)]
-        per_split[split] = {k: _mean([r.get(k) for r in rows]) for k in keys} | {"n": len(rows)}
+    for source in SOURCES:
+        rows = [r for r in res["items"] if str(r.get("stem", "")).rsplit("_", 1)[0] == source]
+        if not rows:
+            continue
+        per_split[source] = {k: _mean([r.get(k) for r in rows]) for k in keys} | {"n": len(rows)}
     quality = _label_quality(summary, res["items"])
     return {"engine": run.get("engine"), "workers": run.get("workers"), "wall_s": round(wall, 1),
             "items_fitted_this_run": fitted, "labels_per_s": round(fitted / wall, 4) if fitted else None,
@@ -150,6 +174,7 @@ def main() -> None:
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--n", type=int, default=5000)
     ap.add_argument("--obese-fraction", type=float, default=0.5)
+    ap.add_argument("--wide-fraction", type=float, default=0.5, help="share of each body split from the wide world")
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--synth-batch", type=int, default=32)
     ap.add_argument("--label", action="store_true", help="then label the pool and score the labels")
@@ -158,10 +183,11 @@ def main() -> None:
     ap.add_argument("--schedule", default="5P4Q")
     ap.add_argument("--iters", type=int, default=0, help="iterations per step (0: the default 20)")
     args = ap.parse_args()
-    if args.n < 1 or not 0 <= args.obese_fraction <= 1:
-        raise SystemExit("--n must be >= 1 and --obese-fraction in 0..1")
+    if args.n < 1 or not 0 <= args.obese_fraction <= 1 or not 0 <= args.wide_fraction <= 1:
+        raise SystemExit("--n must be >= 1 and --obese-fraction, --wide-fraction in 0..1")
     t0 = time.perf_counter()
-    res = {"pool": make_pool(args.out, args.n, args.obese_fraction, args.size, args.synth_batch)}
+    res = {"pool": make_pool(args.out, args.n, args.obese_fraction, args.size, args.synth_batch,
+                              args.wide_fraction)}
     res["pool"]["make_s"] = round(time.perf_counter() - t0, 1)
     if args.label:
         res["labels"] = label_and_score(args.out, args.workers, args.batch, args.schedule, args.iters)
