@@ -1,6 +1,6 @@
 """Fit settings on a validation split: one fit + eval per named override set; prints JSON.
 
-Each override set changes the default ``FitConfig``: ``p_<field>`` / ``q_<field>`` (a ``PStepConfig`` /
+Each override set changes a ``FitConfig`` preset (``--preset``, default "anny"): ``p_<field>`` / ``q_<field>`` (a ``PStepConfig`` /
 ``QStepConfig`` field: ``p_lr``, ``p_iters``, ``p_shape_lr_scale``, ``p_priors``, ``p_camera_scale``,
 ``p_first_shape_loss``, ``q_lr``, ``q_iters``, ...), ``sigma`` (L_shape blur, px^2), ``r_<field>`` (a ``SoftRenderConfig`` field of ``render.soft``, or a
 ``RenderSettings`` field), ``w_<term>`` (a ``LossWeights`` field) or any ``FitConfig`` field
@@ -46,6 +46,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=32, help="items (and batch size)")
     ap.add_argument("--checkpoint", default=None, help="regressor checkpoint (default: the shipped one)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--preset", default="anny", help="the FitConfig preset the overrides change (anny, nomask, paper)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -57,7 +58,7 @@ def main() -> None:
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, overrides in json.loads(args.configs).items():
-            cfg = FitConfig()
+            cfg = FitConfig.preset(args.preset)
             for k, v in overrides.items():
                 cfg = override(cfg, k, v)
             out = Path(tmp) / name
@@ -67,7 +68,8 @@ def main() -> None:
             mean = evaluate(out, args.data, progress=False)["mean"]
             rows[name] = {k: mean[k] for k in ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_sc", "miou")} | {"sec_per_item": sec}
             print(json.dumps({name: rows[name]}), flush=True)
-    print(json.dumps({"data": args.data, "n": args.n, "threads": args.threads, "results": rows}))
+    print(json.dumps({"data": args.data, "n": args.n, "threads": args.threads, "preset": args.preset,
+                      "checkpoint": args.checkpoint or "shipped default", "results": rows}))
 
 
 if __name__ == "__main__":

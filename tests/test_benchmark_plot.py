@@ -9,6 +9,7 @@ from typer.testing import CliRunner
 
 from everybody.benchmark import plot_figure4
 from everybody.cli import app
+from everybody.fit.config import FitConfig
 
 
 def _res(split: str, shift: float) -> dict:
@@ -34,22 +35,33 @@ def test_plot_with_rejects_other_json(tmp_path):
 
 
 def test_iterations_protocols_tiny(tmp_path):
-    """--study iterations is the paper's no-mask protocol (no L_shape, the base network blind to the
-    masks); --shape-loss is the variant with masks. Tiny split, 1 iteration per step."""
+    """--study iterations is the paper's no-mask protocol (no L_shape, the shipped no-mask network, the
+    nomask preset); --protocol masks is the variant with masks; a mask-seeing checkpoint has its masks
+    hidden under no-masks. Tiny split, 1 iteration per step."""
     from dataclasses import replace
 
-    from everybody.benchmark import run_benchmark
-    from everybody.fit.config import FitConfig
+    from everybody import regressor as reg
+    from everybody.benchmark import run_benchmark, table_rows
 
-    base = FitConfig()
-    base = replace(base, p_step=replace(base.p_step, iters=1), q_step=replace(base.q_step, iters=1))
-    kw = dict(split="standard", n=2, seed=3, study="iterations", base=base, root=tmp_path, progress=False,
+    def one_iter(preset):
+        base = FitConfig.preset(preset)
+        return replace(base, p_step=replace(base.p_step, iters=1), q_step=replace(base.q_step, iters=1))
+
+    kw = dict(split="standard", n=2, seed=3, study="iterations", root=tmp_path, progress=False,
               methods=["regressor", "omr-1P1Q"], batch_size=2)  # fmt: skip
-    blind = run_benchmark(**kw)
-    seeing = run_benchmark(**kw, shape_loss=True)
-    assert blind["protocol"] == "no masks" and not blind["base"]["sees_masks"] and blind["base"]["trained_with_masks"]
-    assert seeing["protocol"] == "masks" and seeing["base"]["sees_masks"]
-    # the regressor row differs only through the hidden masks
-    assert blind["methods"]["regressor"]["pa_mpjpe"] != seeing["methods"]["regressor"]["pa_mpjpe"]
+    blind = run_benchmark(**kw, base=one_iter("nomask"))
+    seeing = run_benchmark(**kw, base=one_iter("anny"), protocol="masks")
+    hidden = run_benchmark(**kw, base=one_iter("nomask"), checkpoint=reg.default_checkpoint_path())
+    assert blind["protocol"] == "no-masks" and blind["base"] == {
+        "checkpoint": "shipped nomask", "sees_masks": False, "trained_with_masks": False}
+    assert seeing["protocol"] == "masks" and seeing["base"]["sees_masks"] and seeing["base"]["trained_with_masks"]
+    assert not hidden["base"]["sees_masks"] and hidden["base"]["trained_with_masks"]
+    # the same network's regressor row differs only through the hidden masks
+    assert hidden["methods"]["regressor"]["pa_mpjpe"] != seeing["methods"]["regressor"]["pa_mpjpe"]
+    # Table 1 under the no-mask protocol keeps the rows without L_shape
+    assert [r[0] for r in table_rows("methods", "no-masks")] == ["regressor", "smplify", "eft", "omr"]
+    assert all(not shape for _, _, shape, _ in table_rows("iterations", "no-masks"))
+    with pytest.raises(ValueError, match="protocol"):
+        run_benchmark(split="standard", n=2, protocol="bogus", root=tmp_path)
     with pytest.raises(ValueError, match="study"):
         run_benchmark(split="standard", n=2, study="bogus", root=tmp_path)

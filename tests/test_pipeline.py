@@ -110,3 +110,19 @@ def test_label_pool_makes_a_training_set(tmp_path):
     assert summary["labeled"] == 3 == len(ds) and bool(ds.has_gt.all()) and bool(ds.has_mask.all())
     gt = read_gt(tmp_path / "lab" / "dataset" / "gt" / f"{ds.stems[0]}.npz")
     assert gt["body_model"].startswith("anny") and len(gt["params"]["pose"]) == 22
+
+
+def test_label_with_each_labeller(tmp_path):
+    """``label_pool`` labels with SMPLify and EFT too (the paper's Table 3); the method is recorded,
+    and the CLI refuses a method that makes no labels, naming the flag."""
+    from everybody.fit.labels import label_pool
+
+    pool = tmp_path / "pool"
+    generate(pool, split="pool", n=2, seed=9, config=SynthConfig(image_size=128, batch_size=4), progress=False)
+    for method in ("smplify", "eft"):
+        summary = label_pool(pool, tmp_path / method, _fast(method), batch_size=4, progress=False)
+        assert summary["method"] == method and summary["labeled"] == 2
+    with pytest.raises(ValueError, match="labellers"):
+        label_pool(pool, tmp_path / "reg", _fast("regressor"), batch_size=4, progress=False)
+    r = CliRunner().invoke(app, ["label", str(pool), "--out", str(tmp_path / "x"), "--method", "regressor"])
+    assert r.exit_code == 2 and "--method" in r.output

@@ -341,6 +341,8 @@ def test_tiny_training_writes_checkpoint_and_resumes(tiny_data, tmp_path):
 def test_load_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         regressor.load(tmp_path / "missing.pt")
+    with pytest.raises(ValueError, match="shipped network"):
+        regressor.default_checkpoint_path("bogus")
     bad = tmp_path / "bad.pt"
     torch.save({"model": {}}, bad)
     with pytest.raises(ValueError, match="config"):
@@ -360,12 +362,17 @@ def test_train_config_rejects_bad_values():
 # ---------------------------------------------------------------------------------------------
 
 
-def test_default_checkpoint_small_and_finite():
-    path = regressor.default_checkpoint_path()
+@pytest.mark.parametrize("name", regressor.SHIPPED)
+def test_shipped_checkpoints_small_and_finite(name):
+    """Every shipped network loads by name (``load_default(name=...)`` and ``load("nomask")``), is
+    small, and predicts finite parameters; "nomask" is the one that never sees the masks."""
+    path = regressor.default_checkpoint_path(name)
     assert path.is_file(), f"{path} missing"
     assert path.stat().st_size <= 25 * 2**20
-    reg = regressor.load_default()
-    assert not reg.training
+    assert path.with_suffix(".json").is_file(), "every shipped network has its record"
+    reg = regressor.load_default(name=name)
+    assert not reg.training and reg.config.use_masks == (name != "nomask")
+    assert regressor.load(name).config == reg.config
     kp = torch.zeros(2, 17, 3)
     kp[..., 0] = torch.linspace(90, 160, 17)
     kp[..., 1] = torch.linspace(40, 220, 17)

@@ -51,6 +51,30 @@ TABLE2_SHAPE: tuple[tuple[str, str, bool, dict], ...] = (  # Table 2's iteration
 )
 # the paper's Table 2 protocol (Human3.6M: no part masks): the same rows without L_shape
 TABLE2: tuple[tuple[str, str, bool, dict], ...] = tuple((lab, m, False, over) for lab, m, _, over in TABLE2_SHAPE)
+# Two protocols: "masks" (the SSP-3D analogue: part masks exist, L_shape where a row asks for it, the
+# base network sees the masks) and "no-masks" (the Human3.6M analogue: no L_shape anywhere, a base
+# network whose input has no masks). Each has its preset, tuned on validation seeds only, and its
+# shipped base network (``regressor.SHIPPED``).
+PROTOCOLS: dict[str, dict[str, str]] = {
+    "masks": {"preset": "anny", "network": "default"},
+    "no-masks": {"preset": "nomask", "network": "nomask"},
+}
+
+
+def default_protocol(study: str) -> str:
+    """The paper's protocol of each study: Table 1 (SSP-3D) has masks, Table 2 (Human3.6M) has none."""
+    return "no-masks" if study == "iterations" else "masks"
+
+
+def table_rows(study: str, protocol: str) -> tuple[tuple[str, str, bool, dict], ...]:
+    """The rows (label, method, shape loss, overrides) of a study under a protocol."""
+    if study not in ("methods", "iterations"):
+        raise ValueError(f"study {study!r}: expected 'methods' or 'iterations'")
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol {protocol!r}: expected one of {', '.join(PROTOCOLS)}")
+    if study == "iterations":
+        return TABLE2_SHAPE if protocol == "masks" else TABLE2
+    return TABLE1 if protocol == "masks" else tuple(r for r in TABLE1 if not r[2])
 TABLE_KEYS = ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_sc", "pve_t_torso", "pve_t_legs", "pve_t_arms", "pve_t_head",
               "miou")  # fmt: skip
 # per-item percentiles reported beside the means (benchmark rows: "<key>_median", "<key>_p90")
@@ -94,29 +118,32 @@ def run_benchmark(
     progress: bool = True,
     methods: list[str] | None = None,
     poses: str = "standard",
-    shape_loss: bool = False,
+    protocol: str | None = None,
     checkpoint: str | Path | None = None,
 ) -> dict:
     """Run every method of Table 1 (``study="methods"``) or Table 2 (``"iterations"``) and evaluate on a
-    ``poses`` ("standard" | "wide") split, every method from the regressor ``checkpoint`` (None: the
-    shipped one).
+    ``poses`` ("standard" | "wide") split, every method from the same base network.
 
-    Table 2 follows the paper's protocol by default (Human3.6M has no part masks): no L_shape in any
-    row, and a base network that sees no masks (``RegressorConfig.use_masks=False``: the checkpoint's
-    own setting when it is a no-mask network, else its mask channels are hidden). ``shape_loss=True``
-    is the variant with masks (every fitting row with L_shape, the network seeing the masks)."""
-    if study not in ("methods", "iterations"):
-        raise ValueError(f"study {study!r}: expected 'methods' or 'iterations'")
-    no_masks = study == "iterations" and not shape_loss
-    rows = TABLE1 if study == "methods" else TABLE2 if no_masks else TABLE2_SHAPE
+    ``protocol`` (None: the study's own, ``default_protocol``): "masks" or "no-masks" (``PROTOCOLS``).
+    Under "no-masks" no row uses L_shape (Table 1 keeps its rows without it) and the base network sees
+    no masks (``RegressorConfig.use_masks=False``: the checkpoint's own setting when it is a no-mask
+    network, else its mask channels are hidden). ``checkpoint`` (None: the protocol's shipped network)
+    and ``base`` (None: the protocol's preset) override the protocol's defaults."""
+    protocol = protocol or default_protocol(study)
+    rows = table_rows(study, protocol)
     if methods:
         rows = tuple(r for r in rows if r[0] in methods)
-    net = reg.load(checkpoint, device=device) if checkpoint is not None else reg.load_default(device=device)
+    spec = PROTOCOLS[protocol]
+    if checkpoint is not None:
+        net = reg.load(checkpoint, device=device)
+    else:
+        net = reg.load_default(device=device, name=spec["network"])
     data = dataset_dir(split, n, seed, root, poses=poses)
     base_masks = net.config.use_masks
-    if no_masks:
+    if protocol == "no-masks":
         net.config = replace(net.config, use_masks=False)
-    base = base or FitConfig()
+    preset = "custom" if base is not None else spec["preset"]
+    base = base or FitConfig.preset(spec["preset"])
     results: dict[str, dict] = {}
     for label, method, shape, over in rows:
         cfg = _config(base, method, shape, over)
@@ -132,10 +159,11 @@ def run_benchmark(
         row["sec_per_item"] = wall / max(n, 1)
         row["failures"] = len(ev["failures"])
         results[label] = row
-    protocol = "no masks" if no_masks else "masks"
+    shipped = f"shipped {spec['network']}"
     return {"split": split, "poses": poses, "n": n, "seed": seed, "study": study, "protocol": protocol,
-            "base": {"checkpoint": str(checkpoint) if checkpoint is not None else "shipped", "sees_masks": net.config.use_masks,
-                     "trained_with_masks": base_masks},
+            "preset": preset,
+            "base": {"checkpoint": str(checkpoint) if checkpoint is not None else shipped,
+                     "sees_masks": net.config.use_masks, "trained_with_masks": base_masks},
             "methods": results}  # fmt: skip
 
 
@@ -157,8 +185,9 @@ def format_benchmark(res: dict) -> str:
     head = f"{'method':<15}" + "".join(f"{k:>{width[k]}}" for k in keys)
     poses = res.get("poses", "standard")
     title = f"split={res['split']} poses={poses} n={res['n']} seed={res['seed']}"
-    if res.get("study") == "iterations":
-        title += f" protocol={res.get('protocol', 'masks')}"
+    title += f" protocol={res.get('protocol', 'masks')}"
+    if res.get("preset"):
+        title += f" preset={res['preset']}"
     lines = [title, head, "-" * len(head)]
     for label, row in res["methods"].items():
         cells = []

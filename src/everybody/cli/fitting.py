@@ -24,20 +24,22 @@ def fit(
     out: Path = typer.Option(..., help="fit directory to write"),
     method: str = typer.Option("omr", help="regressor | smplify | smplify-mean | eft | omr"),
     schedule: str = typer.Option("5P4Q", help="OMR schedule, e.g. 1P1Q, 5P4Q"),
-    shape_loss: bool = typer.Option(True, "--shape-loss/--no-shape-loss", help="use L_shape"),
+    shape_loss: bool = typer.Option(None, "--shape-loss/--no-shape-loss",
+                                    help="use L_shape (default: the preset's; on except in nomask)"),
     iters: int = typer.Option(None, help="iterations per step (P and Q)"),
     p_lr: float = typer.Option(None, help="P-step learning rate"),
     q_lr: float = typer.Option(None, help="Q-step learning rate"),
     batch: int = typer.Option(32, help="images per batch"),
-    checkpoint: Path = typer.Option(None, help="regressor checkpoint (default: the shipped one); --body smpl: "
-                                    "a SPIN-layout checkpoint (required)"),
+    checkpoint: Path = typer.Option(None, help="regressor checkpoint, or a shipped one by name: default | nomask "
+                                    "(default: default); --body smpl: a SPIN-layout checkpoint (required)"),
     device: str = typer.Option("cpu"),
     viz: bool = typer.Option(False, "--viz", help="write overlay and side-view pictures (datasets; photos always get them)"),
     limit: int = typer.Option(None, help="fit only the first N items of the dataset (>= 1)"),
     retry_failed: bool = typer.Option(True, "--retry-failed/--no-retry-failed",
                                       help="on a rerun, fit the items that failed before again"),
-    preset: str = typer.Option(None, help="anny (tuned defaults) | paper (the supplement's exact settings) | smpl "
-                               "(paper, SMPL); default: anny, smpl with --body smpl"),
+    preset: str = typer.Option(None, help="anny (tuned defaults) | nomask (tuned without L_shape, for data without "
+                               "part masks) | paper (the supplement's exact settings) | smpl (paper, SMPL); default: "
+                               "anny, smpl with --body smpl"),
     body: str = typer.Option("anny", "--body", help="body model: anny | smpl (needs --model-path, --checkpoint)"),
     model_path: Path = typer.Option(None, "--model-path", help="--body smpl: SMPL model file (SMPL_NEUTRAL.pkl) or folder"),
     gender: str = typer.Option("neutral", help="--body smpl: neutral | male | female"),
@@ -76,9 +78,9 @@ def fit(
     check_schedule(schedule)
     device = check_device(device)
     try:
-        cfg = FitConfig.preset(preset or ("smpl" if body == "smpl" else "anny"), method=method, schedule=schedule,
-                               shape_loss=shape_loss, **body_options(body, model_path, gender, pose_prior, vposer_path,
-                                                                      gmm_path, checkpoint))  # fmt: skip
+        kw = {} if shape_loss is None else {"shape_loss": shape_loss}
+        cfg = FitConfig.preset(preset or ("smpl" if body == "smpl" else "anny"), method=method, schedule=schedule, **kw,
+                               **body_options(body, model_path, gender, pose_prior, vposer_path, gmm_path, checkpoint))  # fmt: skip
     except ValueError as e:
         fail(e)
     if iters is not None:
@@ -142,6 +144,8 @@ def _report_fit(summary: dict, out: Path) -> int:
 def label(
     pool: Path = typer.Argument(..., help="2D-only dataset (keypoints + masks, no gt/)"),
     out: Path = typer.Option(..., help="output: OUT/fits and OUT/dataset (with gt/ = the fits)"),
+    method: str = typer.Option("omr", help="the labeller: omr | eft | smplify (the paper's Table 3 compares the "
+                               "three)"),
     batch: int = typer.Option(32, help="images per batch"),
     shape_loss: bool = typer.Option(True, "--shape-loss/--no-shape-loss"),
     schedule: str = typer.Option("5P4Q"),
@@ -162,17 +166,19 @@ def label(
     recover: bool = typer.Option(True, "--recover/--no-recover",
                                  help="refit the items whose fit did not converge from other starts"),
 ) -> None:
-    """Make mesh labels for a 2D-only dataset with OMR (then: everybody train --data train,OUT/dataset).
+    """Make mesh labels for a 2D-only dataset with OMR (or --method; then: everybody train --data train,OUT/dataset).
 
     One process by default; on Ray with --workers N / --ray-address (the 'distributed' extra):
     shards of --batch items, resumable, every label written once, failures recorded per item."""
     from everybody.fit import label_ray as lr  # on use: CLI start-up
     from everybody.fit.config import FitConfig
-    from everybody.fit.labels import label_pool
+    from everybody.fit.labels import LABELLERS, label_pool
 
     check_range("--batch", batch, 1, 1024)
     check_range("--workers", workers, 1, 4096)
     check_schedule(schedule)
+    if method not in LABELLERS:
+        fail(ValueError(f"--method {method!r}: the labellers are {', '.join(LABELLERS)}"))
     device = check_device(device)
     if not (pool / "annotations.json").is_file():
         fail(FileNotFoundError(f"{pool}: not a dataset directory (no annotations.json)"))
@@ -181,8 +187,8 @@ def label(
     body_kw = body_options(body, model_path, gender, pose_prior, vposer_path, gmm_path, checkpoint)
     if body_kw and (workers is not None or ray_address is not None):
         fail(ValueError("--body smpl: labels in one process (drop --workers / --ray-address)"))
-    label_cfg = FitConfig.preset("smpl", schedule=schedule, shape_loss=shape_loss, **body_kw) if body_kw else \
-        FitConfig(schedule=schedule, shape_loss=shape_loss)  # fmt: skip
+    label_cfg = FitConfig.preset("smpl", method=method, schedule=schedule, shape_loss=shape_loss, **body_kw) \
+        if body_kw else FitConfig(method=method, schedule=schedule, shape_loss=shape_loss)  # fmt: skip
     if not recover:
         label_cfg = replace(label_cfg, recovery=replace(label_cfg.recovery, enabled=False))
     ray_cfg = None

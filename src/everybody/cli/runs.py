@@ -101,10 +101,11 @@ def benchmark(
     split: str = typer.Option("obese", help="obese | standard"),
     n: int = typer.Option(100, help="items"),
     seed: int = typer.Option(1, help="dataset seed (test seeds: 1 obese, 2 standard)"),
-    study: str = typer.Option("methods", help="methods (Table 1) | iterations (Table 2: the paper's protocol, no "
-                              "masks anywhere, unless --shape-loss)"),
-    shape_loss: bool = typer.Option(False, "--shape-loss", help="--study iterations: the variant with masks (L_shape "
-                                    "in every fitting row, the base network sees the masks)"),
+    study: str = typer.Option("methods", help="methods (Table 1) | iterations (Table 2)"),
+    protocol: str = typer.Option(None, help="masks (the SSP-3D analogue; default of --study methods) | no-masks (the "
+                                 "paper's Table 2 protocol, default of --study iterations: no L_shape anywhere, a "
+                                 "base network that sees no masks)"),
+    preset: str = typer.Option(None, help="fit settings (default: the protocol's tuned preset, anny or nomask)"),
     batch: int = typer.Option(32),
     as_json: bool = typer.Option(False, "--json", help="print JSON"),
     device: str = typer.Option("cpu"),
@@ -121,8 +122,9 @@ def benchmark(
     pose_prior: str = typer.Option("auto", "--pose-prior", help="--dataset: auto (l2) | l2 | vposer | gmm"),
     vposer_path: Path = typer.Option(None, "--vposer-path", help="--pose-prior vposer: VPoser v2 folder or .ckpt"),
     gmm_path: Path = typer.Option(None, "--gmm-path", help="--pose-prior gmm: SMPLify's gmm_08.pkl"),
-    checkpoint: Path = typer.Option(None, help="the base network: a regressor checkpoint of this project (default "
-                                    "the shipped one); with --dataset a SPIN-layout checkpoint"),
+    checkpoint: Path = typer.Option(None, help="the base network: a regressor checkpoint of this project or a shipped "
+                                    "one by name (default: the protocol's, default or nomask); with --dataset a "
+                                    "SPIN-layout checkpoint"),
     plot: Path = typer.Option(None, "--plot", help="write the paper's Figure 4 (MPJPE against PVE-T) as a PNG"),
     plot_with: list[Path] = typer.Option(None, "--plot-with",
                                          help="--plot: also draw the methods of these saved `--json` results "
@@ -131,6 +133,7 @@ def benchmark(
     """Run all methods from the shipped regressor on a synthetic split and print the paper-style table;
     with --dataset, the paper's Table 1 (SSP-3D) or Table 2 (Human3.6M) from a SPIN network and SMPL."""
     from everybody.benchmark import format_benchmark, plot_figure4, run_benchmark  # on use: CLI start-up
+    from everybody.fit.config import FitConfig  # on use: CLI start-up
     from everybody.synth import POSE_DISTRIBUTIONS
 
     if dataset is not None:
@@ -148,13 +151,14 @@ def benchmark(
     others = [_read_results(p) for p in plot_with or []]
     if plot is not None and study != "methods":
         fail(ValueError("--plot: Figure 4 plots the methods study (--study methods)"))
-    if shape_loss and study != "iterations":
-        fail(ValueError("--shape-loss: only for --study iterations (Table 1 has rows with and without L_shape)"))
     try:
+        base = FitConfig.preset(preset) if preset is not None else None
         res = run_benchmark(
             split, n, seed, study=study, batch_size=batch, device=device, progress=not as_json, poses=poses,
-            shape_loss=shape_loss, checkpoint=checkpoint,
+            protocol=protocol, checkpoint=checkpoint, base=base,
         )
+        if preset is not None:
+            res["preset"] = preset
         if plot is not None:
             plot_figure4([res, *others], plot)
     except (ValueError, OSError) as e:

@@ -41,6 +41,16 @@ PRESETS: dict[str, dict[str, Any]] = {
         "weights": LossWeights(),
         "render": _FIT_RENDER,
     },
+    # the no-mask protocol (no L_shape, the shipped no-mask network): tuned on the same validation
+    # seeds without L_shape (docs/methods.md, "Presets")
+    "nomask": {
+        "p_step": PStepConfig(iters=20, lr=1e-5, trainable="head", shape_lr_scale=4.0, priors=True, camera_scale=True,
+                              first_shape_loss=True),  # fmt: skip
+        "q_step": QStepConfig(iters=20, lr=1e-2),
+        "weights": LossWeights(),
+        "render": _FIT_RENDER,
+        "shape_loss": False,
+    },
     "paper": _PAPER,
     "smpl": {**_PAPER, "body_model": "smpl"},
 }
@@ -124,10 +134,11 @@ class FitConfig:
 
     @classmethod
     def preset(cls, name: str, **kw) -> FitConfig:
-        """A ``PRESETS`` row: "anny" (default, tuned), "paper" or "smpl" (the paper's settings with
-        body_model "smpl"); ``kw`` override any field."""
+        """A ``PRESETS`` row: "anny" (default, tuned), "nomask" (tuned for the no-mask protocol: no
+        L_shape), "paper" or "smpl" (the paper's settings with body_model "smpl"); ``kw`` override any
+        field."""
         if name not in PRESETS:
-            raise ValueError(f"preset {name!r}: expected 'anny', 'paper' or 'smpl'")
+            raise ValueError(f"preset {name!r}: expected one of {', '.join(PRESETS)}")
         return cls(**{**{k: _preset(name, k) for k in PRESETS[name]}, **kw})
 
 

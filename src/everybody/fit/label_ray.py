@@ -421,7 +421,7 @@ def _run_shards(ray: Any, shards: list[_Shard], writer: Any, net: Any, cfg: Any,
     net_ref = ray.put(net)
     stamp = _pool_stamp(pool)
     total = sum(len(s.items) for s in shards)
-    bar = tqdm(total=total, desc=f"label {cfg.method} on Ray ({n_workers} workers)", unit="img", disable=not progress,
+    bar = tqdm(total=total, desc=f"label {cfg.method} on Ray ({n_workers} worker{'s' if n_workers != 1 else ''})", unit="img", disable=not progress,
                dynamic_ncols=True)  # fmt: skip
     queue, pending = deque(shards), {}
     limit = n_workers * rc.queue_per_worker

@@ -44,7 +44,10 @@ from everybody.fit.label_ray import fit_pool_ray
 from everybody.fit.run import fit_dataset
 from everybody.io_utils import atomic_write_json, json_dumps, save_npz_atomic
 
-__all__ = ["LABELS", "labeled_dataset", "label_pool"]
+__all__ = ["LABELS", "LABELLERS", "labeled_dataset", "label_pool"]
+
+# the fitting methods that make labels (the paper's Table 3 compares the three; OMR is the default)
+LABELLERS: tuple[str, ...] = ("omr", "eft", "smplify")
 
 LABEL_LOSS_DEFINITION = "w_2D * loss_2d + w_shape * loss_shape (the fit's weights; see everybody.fit.labels)"
 
@@ -140,7 +143,8 @@ def labeled_dataset(pool_dir: str | Path, fits_dir: str | Path, out_dir: str | P
 
 def label_pool(pool_dir: str | Path, out_dir: str | Path, cfg: FitConfig | None = None, *, ray: Any = None,
                **fit_kwargs) -> dict:  # fmt: skip
-    """Fit ``pool_dir`` (OMR by default) into ``out_dir/fits`` and write ``out_dir/dataset``.
+    """Fit ``pool_dir`` (OMR by default; ``cfg.method`` one of ``LABELLERS``) into ``out_dir/fits`` and
+    write ``out_dir/dataset``.
 
     ``ray``: a ``label_ray.RayConfig`` to fit on Ray (None: one process, ``fit_dataset``);
     ``fit_kwargs`` go to the fitting function (regressor, batch_size, device, progress, limit,
@@ -148,6 +152,8 @@ def label_pool(pool_dir: str | Path, out_dir: str | Path, cfg: FitConfig | None 
     with the reason in ``errors``). ``out_dir`` must not be, or lie inside, the pool (its outputs
     would overwrite inputs). Returns the labels.json summary."""
     out = Path(out_dir)
+    if cfg is not None and cfg.method not in LABELLERS:
+        raise ValueError(f"method {cfg.method!r}: the labellers are {', '.join(LABELLERS)}")
     rp, ro = Path(pool_dir).resolve(), out.resolve()
     if ro == rp or rp in ro.parents:
         raise ValueError(f"--out {out_dir}: lies inside the pool {pool_dir}; write the labels elsewhere")

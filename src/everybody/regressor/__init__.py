@@ -15,7 +15,14 @@ and ``train_losses``). OMR's P-step fine-tunes per-sample weight copies of ``reg
 
 from __future__ import annotations
 
-from everybody.regressor.model import Regressor, RegressorConfig, default_checkpoint_path, load, load_default
+from everybody.regressor.model import (
+    SHIPPED,
+    Regressor,
+    RegressorConfig,
+    default_checkpoint_path,
+    load,
+    load_default,
+)
 from everybody.regressor.output import RegressorOutput
 from everybody.regressor.proxy import (
     NUM_HEATMAPS,
@@ -40,6 +47,7 @@ __all__ = [
     "load",
     "load_default",
     "default_checkpoint_path",
+    "SHIPPED",
     "train",
     "evaluate_regressor",
     "export_checkpoint",

@@ -329,14 +329,25 @@ class Regressor(nn.Module):
         return self.head(self.trunk(x))
 
 
-def default_checkpoint_path() -> Path:
-    """Path of the shipped checkpoint ``everybody/weights/default.pt``."""
-    return Path(__file__).resolve().parent.parent / "weights" / "default.pt"
+# the shipped networks (``everybody/weights/<name>.pt``, each with a ``<name>.json`` record):
+# "default" sees RGB + keypoint heatmaps + part masks; "nomask" sees no masks (``use_masks=False``),
+# the base of the paper's no-mask protocol (Table 2, Human3.6M)
+SHIPPED: tuple[str, ...] = ("default", "nomask")
+
+
+def default_checkpoint_path(name: str = "default") -> Path:
+    """Path of a shipped checkpoint ``everybody/weights/<name>.pt`` (``SHIPPED``)."""
+    if name not in SHIPPED:
+        raise ValueError(f"shipped network {name!r}: expected one of {', '.join(SHIPPED)}")
+    return Path(__file__).resolve().parent.parent / "weights" / f"{name}.pt"
 
 
 def load(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> Regressor:
-    """A Regressor (eval mode, on ``device``) from any checkpoint written by ``train`` (it carries its config)."""
+    """A Regressor (eval mode, on ``device``) from any checkpoint written by ``train`` (it carries its
+    config), or a shipped network by its name (``SHIPPED``: "default", "nomask") where no such file is."""
     path = Path(path)
+    if str(path) in SHIPPED and not path.exists():
+        path = default_checkpoint_path(str(path))
     if not path.is_file():
         raise FileNotFoundError(f"{path}: regressor checkpoint not found")
     try:
@@ -355,9 +366,9 @@ def load(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> Re
     return reg.to(device).eval()
 
 
-def load_default(device: str | torch.device = "cpu") -> Regressor:
-    """The shipped regressor (trained on the synthetic ``train`` split), eval mode."""
-    path = default_checkpoint_path()
+def load_default(device: str | torch.device = "cpu", name: str = "default") -> Regressor:
+    """A shipped regressor (``SHIPPED``; trained on the synthetic training splits), eval mode."""
+    path = default_checkpoint_path(name)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: the default regressor checkpoint is missing from the package")
     return load(path, device)
