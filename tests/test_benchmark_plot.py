@@ -32,6 +32,9 @@ def test_plot_with_rejects_other_json(tmp_path):
     assert r.exit_code == 2 and "bad.json" in r.output and "methods" in r.output
     r = CliRunner().invoke(app, ["benchmark", "--study", "iterations", "--plot", str(tmp_path / "f.png")])
     assert r.exit_code == 2 and "Figure 4" in r.output
+    for flag, value in (("--protocol", "bogus"), ("--preset", "bogus")):
+        r = CliRunner().invoke(app, ["benchmark", "--n", "1", flag, value])
+        assert r.exit_code == 2 and f"{flag} 'bogus'" in r.output
 
 
 def test_iterations_protocols_tiny(tmp_path):
@@ -58,10 +61,30 @@ def test_iterations_protocols_tiny(tmp_path):
     assert not hidden["base"]["sees_masks"] and hidden["base"]["trained_with_masks"]
     # the same network's regressor row differs only through the hidden masks
     assert hidden["methods"]["regressor"]["pa_mpjpe"] != seeing["methods"]["regressor"]["pa_mpjpe"]
-    # Table 1 under the no-mask protocol keeps the rows without L_shape
-    assert [r[0] for r in table_rows("methods", "no-masks")] == ["regressor", "smplify", "eft", "omr"]
+    # Table 1 under the no-mask protocol keeps the rows without L_shape, and EFT also at its own lr
+    assert [r[0] for r in table_rows("methods", "no-masks")] == ["regressor", "smplify", "eft", "eft-lr1e-4", "omr"]
     assert all(not shape for _, _, shape, _ in table_rows("iterations", "no-masks"))
     with pytest.raises(ValueError, match="protocol"):
         run_benchmark(split="standard", n=2, protocol="bogus", root=tmp_path)
     with pytest.raises(ValueError, match="study"):
         run_benchmark(split="standard", n=2, study="bogus", root=tmp_path)
+
+
+def test_paired_items_script():
+    """benchmarks/paired_items.py pairs items by stem: A - B, its 95 % interval and the items A wins."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "paired_items.py"
+    spec = importlib.util.spec_from_file_location("paired_items", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    a = [{"stem": f"s{i}", "mpjpe": 10.0 + i, "pa_mpjpe": 5.0} for i in range(4)]
+    b = [{"stem": f"s{i}", "mpjpe": 12.0 + i + (i % 2), "pa_mpjpe": 5.0} for i in reversed(range(4))]
+    b.append({"stem": "only-in-b", "mpjpe": 0.0, "pa_mpjpe": 0.0})
+    res = mod.paired(a, b)
+    assert res["mpjpe"]["n"] == 4 and res["mpjpe"]["mean_a_minus_b"] == -2.5 and res["mpjpe"]["a_better_items"] == 4
+    lo, hi = res["mpjpe"]["ci95"]
+    assert lo < -2.5 < hi < 0
+    assert res["pa_mpjpe"]["mean_a_minus_b"] == 0 and res["pa_mpjpe"]["a_better_items"] == 0
+    assert res["pve_t"] is None

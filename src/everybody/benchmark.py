@@ -1,6 +1,7 @@
 """The paper's comparison (Table 1 / Table 2 analogues) on synthetic splits with exact ground truth.
 
-Every method starts from the same shipped regressor. Datasets are made once and reused from
+Every method starts from the same base network: the protocol's shipped one (``PROTOCOLS``: the
+mask-seeing ``default`` with masks, ``nomask`` without). Datasets are made once and reused from
 ``$EVERYBODY_CACHE/data/<split>-n<N>-s<seed>`` (``<split>-wide-n<N>-s<seed>`` for the wide pose and
 camera distribution, ``poses="wide"``); fits go next to them, one directory per method. Seeds:
 test 1 (obese) and 2 (standard), for both distributions; tune on validation seeds only (201 / 205
@@ -51,10 +52,19 @@ TABLE2_SHAPE: tuple[tuple[str, str, bool, dict], ...] = (  # Table 2's iteration
 )
 # the paper's Table 2 protocol (Human3.6M: no part masks): the same rows without L_shape
 TABLE2: tuple[tuple[str, str, bool, dict], ...] = tuple((lab, m, False, over) for lab, m, _, over in TABLE2_SHAPE)
+TABLE_KEYS = ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_sc", "pve_t_torso", "pve_t_legs", "pve_t_arms", "pve_t_head",
+              "miou")  # fmt: skip
+# per-item percentiles reported beside the means (benchmark rows: "<key>_median", "<key>_p90")
+PERCENTILE_KEYS = ("pa_mpjpe", "pve_t", "pve_t_sc")
+
 # Two protocols: "masks" (the SSP-3D analogue: part masks exist, L_shape where a row asks for it, the
 # base network sees the masks) and "no-masks" (the Human3.6M analogue: no L_shape anywhere, a base
 # network whose input has no masks). Each has its preset, tuned on validation seeds only, and its
 # shipped base network (``regressor.SHIPPED``).
+# The nomask preset's P-step lr (1e-5) is OMR's best on validation; it leaves EFT's 20 iterations
+# short, so Table 1 without masks also runs EFT at its own best lr there (1e-4 over both splits,
+# docs/results.md), and no baseline is handicapped by OMR's tuning
+EFT_OWN_LR_ROW: tuple[str, str, bool, dict] = ("eft-lr1e-4", "eft", False, {"p_lr": 1e-4})
 PROTOCOLS: dict[str, dict[str, str]] = {
     "masks": {"preset": "anny", "network": "default"},
     "no-masks": {"preset": "nomask", "network": "nomask"},
@@ -74,11 +84,11 @@ def table_rows(study: str, protocol: str) -> tuple[tuple[str, str, bool, dict], 
         raise ValueError(f"protocol {protocol!r}: expected one of {', '.join(PROTOCOLS)}")
     if study == "iterations":
         return TABLE2_SHAPE if protocol == "masks" else TABLE2
-    return TABLE1 if protocol == "masks" else tuple(r for r in TABLE1 if not r[2])
-TABLE_KEYS = ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_sc", "pve_t_torso", "pve_t_legs", "pve_t_arms", "pve_t_head",
-              "miou")  # fmt: skip
-# per-item percentiles reported beside the means (benchmark rows: "<key>_median", "<key>_p90")
-PERCENTILE_KEYS = ("pa_mpjpe", "pve_t", "pve_t_sc")
+    if protocol == "masks":
+        return TABLE1
+    rows = [r for r in TABLE1 if not r[2]]
+    rows.insert([r[0] for r in rows].index("eft") + 1, EFT_OWN_LR_ROW)
+    return tuple(rows)
 
 
 def dataset_dir(
@@ -101,6 +111,8 @@ def _config(base: FitConfig, method: str, shape: bool, over: dict) -> FitConfig:
         cfg = replace(cfg, q_step=replace(cfg.q_step, iters=over["q_iters"]))
     if "p_iters" in over:
         cfg = replace(cfg, p_step=replace(cfg.p_step, iters=over["p_iters"]))
+    if "p_lr" in over:
+        cfg = replace(cfg, p_step=replace(cfg.p_step, lr=over["p_lr"]))
     if "schedule" in over:
         cfg = replace(cfg, schedule=over["schedule"])
     return cfg

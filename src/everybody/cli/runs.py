@@ -132,8 +132,13 @@ def benchmark(
 ) -> None:
     """Run all methods from the shipped regressor on a synthetic split and print the paper-style table;
     with --dataset, the paper's Table 1 (SSP-3D) or Table 2 (Human3.6M) from a SPIN network and SMPL."""
-    from everybody.benchmark import format_benchmark, plot_figure4, run_benchmark  # on use: CLI start-up
-    from everybody.fit.config import FitConfig  # on use: CLI start-up
+    from everybody.benchmark import (  # on use: CLI start-up
+        PROTOCOLS,
+        format_benchmark,
+        plot_figure4,
+        run_benchmark,
+    )
+    from everybody.fit.config import PRESETS, FitConfig  # on use: CLI start-up
     from everybody.synth import POSE_DISTRIBUTIONS
 
     if dataset is not None:
@@ -145,6 +150,10 @@ def benchmark(
         fail(ValueError(f"--study {study!r}: expected 'methods' or 'iterations'"))
     if poses not in POSE_DISTRIBUTIONS:
         fail(ValueError(f"--poses {poses!r}: expected one of {', '.join(POSE_DISTRIBUTIONS)}"))
+    if protocol is not None and protocol not in PROTOCOLS:
+        fail(ValueError(f"--protocol {protocol!r}: expected one of {', '.join(PROTOCOLS)}"))
+    if preset is not None and preset not in PRESETS:
+        fail(ValueError(f"--preset {preset!r}: expected one of {', '.join(PRESETS)}"))
     check_range("--n", n, 1, 100_000)
     check_range("--batch", batch, 1, 1024)
     device = check_device(device)

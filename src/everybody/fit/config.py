@@ -41,11 +41,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         "weights": LossWeights(),
         "render": _FIT_RENDER,
     },
-    # the no-mask protocol (no L_shape, the shipped no-mask network): tuned on the same validation
-    # seeds without L_shape (docs/methods.md, "Presets")
+    # the no-mask protocol (no L_shape, the shipped no-mask network): Eq. 4-7 as written (no priors
+    # or camera term in the P-step, one lr for every head weight), head-only, lrs tuned on the same
+    # validation seeds without L_shape (docs/methods.md, "The nomask preset")
     "nomask": {
-        "p_step": PStepConfig(iters=20, lr=1e-5, trainable="head", shape_lr_scale=4.0, priors=True, camera_scale=True,
-                              first_shape_loss=True),  # fmt: skip
+        "p_step": PStepConfig(iters=20, lr=1e-5, trainable="head"),
         "q_step": QStepConfig(iters=20, lr=1e-2),
         "weights": LossWeights(),
         "render": _FIT_RENDER,
