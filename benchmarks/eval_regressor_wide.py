@@ -38,8 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-EVERYBODY = [str(REPO / ".venv" / "bin" / "everybody"), "--threads", "1"]
+from _jobs import EVERYBODY, REPO, one_thread_env  # benchmarks/_jobs.py
+
 # (name, split, seed, poses): validation seeds only
 SPLITS = (
     ("wide-standard-s204", "standard", 204, "wide"),
@@ -48,14 +48,6 @@ SPLITS = (
     ("obese-s205", "obese", 205, "standard"),
 )
 METRICS = ("pa_mpjpe", "mpjpe", "pve_t", "pve_t_sc")
-
-
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env.setdefault("ANNY_CACHE_DIR", str(Path.home() / ".cache" / "anny"))
-    env.setdefault("EVERYBODY_CACHE", str(Path.home() / ".cache" / "everybody"))
-    env.update(OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE", MKL_NUM_THREADS="1", EVERYBODY_THREADS="1")
-    return env
 
 
 def _sha(path: Path) -> str:
@@ -89,7 +81,7 @@ def _stats(items: list[dict], key: str) -> dict[str, float | None]:
 
 def _run(cmd: list[str], log) -> subprocess.CompletedProcess:
     print("+ " + " ".join(cmd), file=log, flush=True)
-    return subprocess.run(cmd, env=_env(), cwd=REPO, capture_output=True, text=True)
+    return subprocess.run(cmd, env=one_thread_env(), cwd=REPO, capture_output=True, text=True)
 
 
 def main() -> None:
@@ -104,7 +96,7 @@ def main() -> None:
     ap.add_argument("--out", help="also write the JSON here ('{step}': the last training checkpoint's step)")
     args = ap.parse_args()
 
-    os.environ.update(_env())
+    os.environ.update(one_thread_env())
     import torch
 
     torch.set_num_threads(1)

@@ -37,26 +37,20 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-EVERYBODY = [str(REPO / ".venv" / "bin" / "everybody"), "--threads", "1"]
+from _jobs import EVERYBODY, REPO, one_thread_env  # benchmarks/_jobs.py
+
 LABELLERS = ("smplify", "eft", "omr")  # everybody.fit.labels.LABELLERS, in the table's order
 TESTS = (("obese", 1), ("standard", 2))  # the test seeds of everybody benchmark
 METRICS = ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_sc", "miou")
 
 
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env.setdefault("ANNY_CACHE_DIR", str(Path.home() / ".cache" / "anny"))
-    env.setdefault("EVERYBODY_CACHE", str(Path.home() / ".cache" / "everybody"))
-    env.update(OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE", MKL_NUM_THREADS="1", EVERYBODY_THREADS="1")
-    return env
-
-
 def _run(cmd: list[str], what: str) -> str:
-    """Run one command (its stderr to ours, for the progress bars); its stdout, or exit naming ``what``."""
+    """Run one ``everybody`` command (its stderr to ours, for the progress bars); its stdout, or exit
+    naming ``what``."""
     print("+ " + " ".join(cmd), file=sys.stderr, flush=True)
-    r = subprocess.run(cmd, env=_env(), cwd=REPO, stdout=subprocess.PIPE, text=True)
-    if r.returncode not in (0, 1) or (r.returncode == 1 and cmd[3] not in ("eval", "label")):
+    r = subprocess.run(cmd, env=one_thread_env(), cwd=REPO, stdout=subprocess.PIPE, text=True)
+    # exit 1 of fit / label / eval: some items were not fitted, labelled or scored (recorded per item)
+    if r.returncode not in (0, 1) or (r.returncode == 1 and cmd[3] not in ("fit", "eval", "label")):
         raise SystemExit(f"{what}: {cmd[3]} exited with {r.returncode}")
     return r.stdout
 
@@ -135,7 +129,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args()
 
-    os.environ.update(_env())
+    os.environ.update(one_thread_env())
     arms = [a.strip() for a in args.arms.split(",") if a.strip()]
     specs = {a: parse_arm(a) for a in arms}
     seeds = [int(s) for s in args.seeds.split(",")]
