@@ -102,11 +102,11 @@ def test_detect_photos_folder_and_resume(tmp_path):
 
     # a rerun does nothing; a changed photo is redone and its old person replaced
     again = detect_photos([src], out, PhotoConfig(), progress=False)
-    assert again["skipped"] == 5 and again["people"] == 2
+    assert again["skipped"] == 3 and again["people"] == 2 and len(again["failed"]) == 2  # each photo counted once
     Image.fromarray(np.full((120, 160, 3), 90, np.uint8)).save(src / "grace.jpg")
     os.utime(src / "grace.jpg", ns=(1, 10**18))
     third = detect_photos([src], out, PhotoConfig(), progress=False)
-    assert third["skipped"] == 4 and third["no_person"] == 1 + 1
+    assert third["skipped"] == 2 and third["no_person"] == 1 + 1
     assert Dataset(out).stems == ["sub/astro_p1"]
     assert not (out / "images" / "grace_p1.jpg").exists()
 

@@ -155,7 +155,9 @@ def detect_photos(
 ) -> dict[str, Any]:
     """Detect the people of every photo under ``inputs`` (files and/or folders) and write the
     dataset ``out_dir`` (module docstring). Returns ``{"photos", "people", "no_person",
-    "failed": [{"source", "error"}], "skipped", "dataset"}``. Bad photos are recorded and skipped."""
+    "failed": [{"source", "error"}], "skipped", "dataset"}``; ``skipped`` counts the photos read
+    before and unchanged, an unchanged unreadable one counts in ``failed`` only. Bad photos are
+    recorded and skipped."""
     cfg = config or PhotoConfig()
     out = Path(out_dir)
     bad_inputs: list[dict[str, str]] = []
@@ -194,11 +196,12 @@ def detect_photos(
                 continue
             if key in done_keys:
                 rec = log.records[key]
-                stats["skipped"] += 1
                 stats["people"] += len(rec.get("people", []))
                 stats["no_person"] += rec.get("status") == "no_person"
-                if rec.get("status") == "failed":
+                if rec.get("status") == "failed":  # unchanged and still unreadable: counted once, as failed
                     stats["failed"].append({"source": source, "error": rec.get("error", "")})
+                else:
+                    stats["skipped"] += 1
                 bar.update(1)
                 continue
             old = old_by_source.get(source)
