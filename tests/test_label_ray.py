@@ -271,17 +271,25 @@ def test_driver_killed_then_rerun_resumes(session, pool, tmp_path):
     log = open(tmp_path / "driver.log", "wb")  # noqa: SIM115 - closed below
     proc = subprocess.Popen([sys.executable, "-c", DRIVER, str(pool), str(out)], env=env, stdout=log, stderr=log)
     tree: list[int] = []
+    nice: dict[int, int | None] = {}  # the nice value of every engine worker seen while the driver runs
+
+    def sample() -> None:
+        tree[:] = sorted(set(tree) | set(_descendants(proc.pid)))
+        for p in tree:
+            if _cmdline(p).startswith(("ray::fit_shard", "ray::IDLE")):
+                nice[p] = _stat_field(p, 18)
+
     try:
-        deadline = time.time() + 120
+        deadline = time.time() + 300  # Ray's start-up and two workers loading Anny, on a busy machine too
         while _summary_count(out) < 2 and proc.poll() is None and time.time() < deadline:
-            tree = sorted(set(tree) | set(_descendants(proc.pid)))
+            sample()
             time.sleep(0.05)
         done_at_kill = _summary_count(out)
-        tree = sorted(set(tree) | set(_descendants(proc.pid)))
-        workers = [p for p in tree if _cmdline(p).startswith(("ray::fit_shard", "ray::IDLE"))]
-        nice = {_stat_field(p, 18) for p in workers} - {None}
-        assert workers and nice == {0}, nice  # the engine's workers run at nice 0, not Ray's 15
-        assert proc.poll() is None, (tmp_path / "driver.log").read_text()[-2000:]
+        assert proc.poll() is None and done_at_kill >= 2, (
+            f"{done_at_kill} labels committed before the deadline; driver log: "
+            f"{(tmp_path / 'driver.log').read_text()[-2000:]}")  # fmt: skip
+        sample()
+        assert nice and set(nice.values()) - {None} == {0}, nice  # the workers run at nice 0, not Ray's 15
         proc.send_signal(signal.SIGKILL)
         proc.wait(30)
     finally:
