@@ -130,8 +130,8 @@ def benchmark(
                                          help="--plot: also draw the methods of these saved `--json` results "
                                               "(e.g. the other split); repeatable"),  # fmt: skip
 ) -> None:
-    """Run all methods from the shipped regressor on a synthetic split and print the paper-style table;
-    with --dataset, the paper's Table 1 (SSP-3D) or Table 2 (Human3.6M) from a SPIN network and SMPL."""
+    """Run all methods from the protocol's shipped network on a synthetic split and print the paper-style
+    table; with --dataset, the paper's Table 1 (SSP-3D) or Table 2 (Human3.6M) from a SPIN network and SMPL."""
     from everybody.benchmark import (  # on use: CLI start-up
         PROTOCOLS,
         format_benchmark,
