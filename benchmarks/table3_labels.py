@@ -39,7 +39,6 @@ import numpy as np
 
 from _jobs import EVERYBODY, REPO, one_thread_env  # benchmarks/_jobs.py
 
-LABELLERS = ("smplify", "eft", "omr")  # everybody.fit.labels.LABELLERS, in the table's order
 TESTS = (("obese", 1), ("standard", 2))  # the test seeds of everybody benchmark
 METRICS = ("mpjpe", "pa_mpjpe", "pve_t", "pve_t_sc", "miou")
 
@@ -57,6 +56,8 @@ def _run(cmd: list[str], what: str) -> str:
 
 def parse_arm(arm: str) -> tuple[str | None, str | None]:
     """``control`` -> (None, None); ``omr`` -> ("omr", None); ``omr:p80`` -> ("omr", "p80")."""
+    from everybody.fit.labels import LABELLERS
+
     method, _, rule = arm.partition(":")
     if method == "control":
         if rule:

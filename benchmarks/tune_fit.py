@@ -4,7 +4,8 @@ Each override set changes a ``FitConfig`` preset (``--preset``, default "anny"):
 ``QStepConfig`` field: ``p_lr``, ``p_iters``, ``p_shape_lr_scale``, ``p_priors``, ``p_camera_scale``,
 ``p_first_shape_loss``, ``q_lr``, ``q_iters``, ...), ``sigma`` (L_shape blur, px^2), ``r_<field>`` (a ``SoftRenderConfig`` field of ``render.soft``, or a
 ``RenderSettings`` field), ``w_<term>`` (a ``LossWeights`` field) or any ``FitConfig`` field
-(``method``, ``shape_loss``, ``schedule``, ``mask_crop``, ...). This is how the README's tuning
+(``method``, ``shape_loss``, ``schedule``, ``mask_crop``, ...); ``everybody.fit.config.override``
+applies them. This is how the README's tuning
 table was made (validation seeds 201 obese / 202 standard, never the test seeds):
 
     everybody synth VAL --split obese --n 32 --seed 201
@@ -17,26 +18,9 @@ import argparse
 import json
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import torch
-
-
-def override(cfg, key: str, value):
-    """FitConfig with one override applied (see the module docstring for the keys)."""
-    for prefix, step in (("p_", "p_step"), ("q_", "q_step")):  # p_lr, p_iters, p_priors, q_lr, q_iters, ...
-        if key.startswith(prefix) and hasattr(getattr(cfg, step), key[2:]):
-            return replace(cfg, **{step: replace(getattr(cfg, step), **{key[2:]: value})})
-    if key == "sigma":
-        key = "r_sigma"
-    if key.startswith("r_") and hasattr(cfg.render.soft, key[2:]):
-        return replace(cfg, render=replace(cfg.render, soft=replace(cfg.render.soft, **{key[2:]: value})))
-    if key.startswith("r_"):
-        return replace(cfg, render=replace(cfg.render, **{key[2:]: value}))
-    if key.startswith("w_"):
-        return replace(cfg, weights=replace(cfg.weights, **{key[2:]: value}))
-    return replace(cfg, **{key: value})
 
 
 def main() -> None:
@@ -53,6 +37,7 @@ def main() -> None:
     from everybody import regressor as reg
     from everybody.evaluate import evaluate
     from everybody.fit import FitConfig, fit_dataset
+    from everybody.fit.config import override
 
     net = reg.load(args.checkpoint) if args.checkpoint else reg.load_default()
     rows = {}

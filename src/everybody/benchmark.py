@@ -25,7 +25,7 @@ from everybody.body.anny import cache_dir
 from everybody.convert import ConvertConfig, convert
 from everybody.data import Dataset, read_fits
 from everybody.evaluate import evaluate
-from everybody.fit.config import FitConfig
+from everybody.fit.config import FitConfig, override
 from everybody.fit.run import fit_dataset
 from everybody.fit.setup import load_fit_models
 from everybody.io_utils import atomic_write_bytes, atomic_write_json
@@ -106,15 +106,10 @@ def dataset_dir(
 
 
 def _config(base: FitConfig, method: str, shape: bool, over: dict) -> FitConfig:
+    """A row's settings: ``base`` with its method, L_shape switch and overrides (``fit.config.override``)."""
     cfg = replace(base, method=method, shape_loss=shape)
-    if "q_iters" in over:
-        cfg = replace(cfg, q_step=replace(cfg.q_step, iters=over["q_iters"]))
-    if "p_iters" in over:
-        cfg = replace(cfg, p_step=replace(cfg.p_step, iters=over["p_iters"]))
-    if "p_lr" in over:
-        cfg = replace(cfg, p_step=replace(cfg.p_step, lr=over["p_lr"]))
-    if "schedule" in over:
-        cfg = replace(cfg, schedule=over["schedule"])
+    for key, value in over.items():
+        cfg = override(cfg, key, value)
     return cfg
 
 
@@ -132,6 +127,7 @@ def run_benchmark(
     poses: str = "standard",
     protocol: str | None = None,
     checkpoint: str | Path | None = None,
+    preset: str | None = None,
 ) -> dict:
     """Run every method of Table 1 (``study="methods"``) or Table 2 (``"iterations"``) and evaluate on a
     ``poses`` ("standard" | "wide") split, every method from the same base network.
@@ -140,7 +136,8 @@ def run_benchmark(
     Under "no-masks" no row uses L_shape (Table 1 keeps its rows without it) and the base network sees
     no masks (``RegressorConfig.use_masks=False``: the checkpoint's own setting when it is a no-mask
     network, else its mask channels are hidden). ``checkpoint`` (None: the protocol's shipped network)
-    and ``base`` (None: the protocol's preset) override the protocol's defaults."""
+    and ``preset`` (a ``PRESETS`` name; None: the protocol's) override the protocol's defaults;
+    ``base``, a whole ``FitConfig``, overrides the preset (recorded as "custom")."""
     protocol = protocol or default_protocol(study)
     rows = table_rows(study, protocol)
     if methods:
@@ -154,8 +151,8 @@ def run_benchmark(
     base_masks = net.config.use_masks
     if protocol == "no-masks":
         net.config = replace(net.config, use_masks=False)
-    preset = "custom" if base is not None else spec["preset"]
-    base = base or FitConfig.preset(spec["preset"])
+    preset = "custom" if base is not None else preset or spec["preset"]
+    base = base or FitConfig.preset(preset)
     results: dict[str, dict] = {}
     for label, method, shape, over in rows:
         cfg = _config(base, method, shape, over)

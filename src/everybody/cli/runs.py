@@ -138,7 +138,7 @@ def benchmark(
         plot_figure4,
         run_benchmark,
     )
-    from everybody.fit.config import PRESETS, FitConfig  # on use: CLI start-up
+    from everybody.fit.config import PRESETS  # on use: CLI start-up
     from everybody.synth import POSE_DISTRIBUTIONS
 
     if dataset is not None:
@@ -161,13 +161,10 @@ def benchmark(
     if plot is not None and study != "methods":
         fail(ValueError("--plot: Figure 4 plots the methods study (--study methods)"))
     try:
-        base = FitConfig.preset(preset) if preset is not None else None
         res = run_benchmark(
             split, n, seed, study=study, batch_size=batch, device=device, progress=not as_json, poses=poses,
-            protocol=protocol, checkpoint=checkpoint, base=base,
+            protocol=protocol, checkpoint=checkpoint, preset=preset,
         )
-        if preset is not None:
-            res["preset"] = preset
         if plot is not None:
             plot_figure4([res, *others], plot)
     except (ValueError, OSError) as e:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 from everybody.fit.objective import LossWeights, RenderSettings
@@ -140,6 +140,26 @@ class FitConfig:
         if name not in PRESETS:
             raise ValueError(f"preset {name!r}: expected one of {', '.join(PRESETS)}")
         return cls(**{**{k: _preset(name, k) for k in PRESETS[name]}, **kw})
+
+
+def override(cfg: FitConfig, key: str, value: Any) -> FitConfig:
+    """``cfg`` with one setting changed, named by ``key``: ``p_<field>`` / ``q_<field>`` a
+    ``PStepConfig`` / ``QStepConfig`` field (``p_lr``, ``q_iters``, ...), ``sigma`` the L_shape blur
+    (px^2), ``r_<field>`` a ``SoftRenderConfig`` field of ``render.soft`` or else a ``RenderSettings``
+    field, ``w_<term>`` a ``LossWeights`` field, anything else a ``FitConfig`` field. The benchmark's
+    rows and ``benchmarks/tune_fit.py`` change settings this way."""
+    for prefix, step in (("p_", "p_step"), ("q_", "q_step")):
+        if key.startswith(prefix) and hasattr(getattr(cfg, step), key[2:]):
+            return replace(cfg, **{step: replace(getattr(cfg, step), **{key[2:]: value})})
+    if key == "sigma":
+        key = "r_sigma"
+    if key.startswith("r_") and hasattr(cfg.render.soft, key[2:]):
+        return replace(cfg, render=replace(cfg.render, soft=replace(cfg.render.soft, **{key[2:]: value})))
+    if key.startswith("r_"):
+        return replace(cfg, render=replace(cfg.render, **{key[2:]: value}))
+    if key.startswith("w_"):
+        return replace(cfg, weights=replace(cfg.weights, **{key[2:]: value}))
+    return replace(cfg, **{key: value})
 
 
 def _check_iters(name: str, iters: object) -> None:

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 from everybody.synth.occluders import OccluderConfig
-from everybody.synth.poses import PoseConfig
+from everybody.synth.poses import FAMILIES, PoseConfig
 from everybody.synth.poses_wide import WIDE_FAMILIES, WIDE_FAMILY_WEIGHTS
 from everybody.synth.shading import ShadingConfig
 from everybody.synth.shapes import ShapeConfig
@@ -197,7 +197,7 @@ class SynthConfig:
             penetration_tol_m=self.penetration_tol_m,
             min_penetrating_points=self.min_penetrating_points,
             max_rounds=src.pose_max_rounds,
-            **({"families": WIDE_FAMILIES} if wide else {}),
+            families=WIDE_FAMILIES if wide else FAMILIES,
         )
 
     def shading_config(self) -> ShadingConfig:
