@@ -37,9 +37,10 @@ def fit(
     limit: int = typer.Option(None, help="fit only the first N items of the dataset (>= 1)"),
     retry_failed: bool = typer.Option(True, "--retry-failed/--no-retry-failed",
                                       help="on a rerun, fit the items that failed before again"),
-    preset: str = typer.Option(None, help="anny (tuned defaults) | nomask (tuned without L_shape, for data without "
-                               "part masks) | paper (the supplement's exact settings) | smpl (paper, SMPL); default: "
-                               "anny, smpl with --body smpl"),
+    preset: str = typer.Option(None, help="anny (tuned defaults; use it for photos) | nomask (the no-mask benchmark "
+                               "protocol: Eq. 4-7 without L_shape or P-step priors, so unseen limbs of a cut-off "
+                               "person are not held) | paper (the supplement's exact settings) | smpl (paper, SMPL); "
+                               "default: anny, smpl with --body smpl"),
     body: str = typer.Option("anny", "--body", help="body model: anny | smpl (needs --model-path, --checkpoint)"),
     model_path: Path = typer.Option(None, "--model-path", help="--body smpl: SMPL model file (SMPL_NEUTRAL.pkl) or folder"),
     gender: str = typer.Option("neutral", help="--body smpl: neutral | male | female"),
