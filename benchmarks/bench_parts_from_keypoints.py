@@ -1,5 +1,9 @@
 """Part masks from silhouette + keypoints against true six-part masks: mean IoU per part, as JSON.
 
+``--method keypoints`` (default) is the geometric rule ``parts_from_keypoints``; ``--method net``
+the learned segmenter (``everybody.parts_net``; also sees the RGB image), the shipped one or
+``--checkpoint``.
+
     .venv/bin/python benchmarks/bench_parts_from_keypoints.py --split standard --seed 204 --n 32
     .venv/bin/python benchmarks/bench_parts_from_keypoints.py --split obese --seed 205 --n 32
     .venv/bin/python benchmarks/bench_parts_from_keypoints.py --data /tmp/pk_std   # an existing dataset
@@ -27,10 +31,14 @@ import numpy as np
 from everybody.data.parts_from_keypoints import PART_NAMES, parts_from_keypoints
 
 
-def evaluate(data: str | Path) -> dict:
+def evaluate(data: str | Path, method: str = "keypoints", checkpoint: str | None = None) -> dict:
     from everybody.data import Dataset
 
     ds = Dataset(data)
+    if method == "net":
+        from everybody.parts_net.model import load, load_default, segment
+
+        net = load(checkpoint) if checkpoint else load_default()
     ious: list[list[float]] = [[] for _ in range(7)]
     per_image = []
     secs = 0.0
@@ -40,7 +48,10 @@ def evaluate(data: str | Path) -> dict:
             continue
         kp = ds.item(i).keypoints
         t = time.perf_counter()
-        pred = parts_from_keypoints(true > 0, kp)
+        if method == "net":
+            pred = segment(net, ds.load_image(i), true > 0, kp, ds.item(i).bbox)
+        else:
+            pred = parts_from_keypoints(true > 0, kp)
         secs += time.perf_counter() - t
         vals = []
         for k in range(1, 7):
@@ -69,9 +80,11 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=32)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--noisy", action="store_true", help="keep the synthetic annotation noise")
+    ap.add_argument("--method", default="keypoints", choices=["keypoints", "net"])
+    ap.add_argument("--checkpoint", default=None, help="--method net: this segmenter instead of the shipped one")
     args = ap.parse_args()
     if args.data:
-        res = {"data": args.data, **evaluate(args.data)}
+        res = {"data": args.data, "method": args.method, **evaluate(args.data, args.method, args.checkpoint)}
     else:
         from dataclasses import replace
 
@@ -81,7 +94,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             generate(tmp, split=args.split, n=args.n, seed=args.seed, config=cfg, progress=False)
             res = {"split": args.split, "seed": args.seed, "n": args.n, "size": args.size,
-                   "clean": not args.noisy, **evaluate(tmp)}
+                   "clean": not args.noisy, "method": args.method, **evaluate(tmp, args.method, args.checkpoint)}
     print(json.dumps({"benchmark": "parts_from_keypoints", **res}, indent=1))
 
 

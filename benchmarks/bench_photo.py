@@ -14,7 +14,13 @@ fits are evaluated against the ground truth.
   annotations differ), and the ratio detected / gt of PVE-T-SC (target <= 1.25).
 
     python benchmarks/bench_photo.py --split standard --seed 204 --n 100   # validation seeds
-    python benchmarks/bench_photo.py --parts keypoints ...                 # derived six parts
+    python benchmarks/bench_photo.py --parts keypoints,net ...             # two part-mask modes
+
+Output: ``detection`` (the scores above), ``gt_parts`` / ``gt_silhouette`` (fits from the gt
+keypoints with the true parts / the true silhouette), ``detected-<parts>`` per ``--parts`` mode,
+and the PVE-T-SC ratios ``pve_t_sc_ratio_detected-<parts>_vs_gt_{parts,silhouette}``.
+(Results written before session 9 name a single mode's keys ``detected`` and
+``pve_t_sc_ratio_detected_vs_gt_*``.)
 """
 
 from __future__ import annotations
@@ -69,7 +75,8 @@ def detection_dataset(gt_dir: Path, det_dir: Path, out: Path, parts: str) -> dic
             gmask = gt.load_mask(i)[0] > 0
             dmask = det.load_mask(best)[0] > 0
             sil_iou.append(float((gmask & dmask).sum() / max((gmask | dmask).sum(), 1)))
-            mask = mask_of(Person(keypoints=kd, scores=np.ones(17), mask=dmask, bbox=det.bboxes[best], score=1.0), parts)
+            mask = mask_of(Person(keypoints=kd, scores=np.ones(17), mask=dmask, bbox=det.bboxes[best], score=1.0), parts,
+                           rgb=gt.load_image(i))  # fmt: skip
             w.add(item.stem, kd, det.bboxes[best], item.width, item.height, K=item.K,
                   image=(gt_dir / "images" / item.file_name).read_bytes(), mask=mask, file_name=item.file_name,
                   extras={"annotation": det.extras(best)["annotation"]})  # fmt: skip
@@ -107,12 +114,18 @@ def main() -> None:
     ap.add_argument("--split", default="standard")
     ap.add_argument("--seed", type=int, default=204)
     ap.add_argument("--n", type=int, default=100)
-    ap.add_argument("--parts", default="auto", choices=("auto", "silhouette", "keypoints"))
+    ap.add_argument("--parts", default="auto", help="comma-separated part-mask modes (auto, silhouette, keypoints, "
+                    "net), each fitted from the same detections")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--work", type=Path, default=None, help="working directory (default: the cache)")
     ap.add_argument("--no-fit", action="store_true", help="detection scores only")
     ap.add_argument("--refit-gt", action="store_true", help="redo the fits from the gt annotations too")
+    ap.add_argument("--detected-only", action="store_true", help="fit the detections only (no ratios)")
     args = ap.parse_args()
+    parts = [p for p in args.parts.split(",") if p]
+    bad = sorted(set(parts) - {"auto", "silhouette", "keypoints", "net"})
+    if bad or not parts:
+        raise SystemExit(f"--parts {args.parts}: expected auto, silhouette, keypoints or net (comma-separated)")
 
     from everybody.benchmark import dataset_dir
     from everybody.evaluate import evaluate
@@ -128,14 +141,16 @@ def main() -> None:
         shutil.rmtree(det_dir)
     detect_photos([gt_dir / "images"], det_dir, progress=False)
     t_detect = time.perf_counter() - t0
-    res: dict = {"split": args.split, "seed": args.seed, "parts": args.parts, "detect_seconds": round(t_detect, 1)}
-    res["detection"] = detection_dataset(gt_dir, det_dir, work / f"detected-{args.parts}", args.parts)
+    res: dict = {"split": args.split, "seed": args.seed, "parts": parts, "detect_seconds": round(t_detect, 1)}
+    for p in parts:  # the detection scores do not depend on the part masks: the last run's are kept
+        res["detection"] = detection_dataset(gt_dir, det_dir, work / f"detected-{p}", p)
     if not args.no_fit:
-        variants = {"gt_parts": gt_dir, "gt_silhouette": silhouette_dataset(gt_dir, work / "gt-silhouette"),
-                    "detected": work / f"detected-{args.parts}"}  # fmt: skip
+        variants = {} if args.detected_only else {"gt_parts": gt_dir,
+                                                  "gt_silhouette": silhouette_dataset(gt_dir, work / "gt-silhouette")}
+        variants |= {f"detected-{p}": work / f"detected-{p}" for p in parts}
         for name, data in variants.items():
-            fits = work / f"fits-{name}-{args.parts}" if name == "detected" else work / f"fits-{name}"
-            reuse = name != "detected" and not args.refit_gt and (fits / "fits" / "summary.json").exists()
+            fits = work / f"fits-{name}"
+            reuse = not name.startswith("detected") and not args.refit_gt and (fits / "fits" / "summary.json").exists()
             if not reuse:  # the fits from gt annotations are kept from an earlier run unless --refit-gt
                 shutil.rmtree(fits, ignore_errors=True)
                 fit_dataset(data, fits, FitConfig(), batch_size=args.batch, progress=False)
@@ -143,10 +158,11 @@ def main() -> None:
             res[name] = {k: ev["mean"].get(k) for k in ("pve_t_sc", "pa_mpjpe", "pve_t", "mpjpe", "miou")}
             res[name]["n"] = ev["n"]
             res[name]["failures"] = len(ev["failures"])
-        g, d = res["gt_silhouette"]["pve_t_sc"], res["detected"]["pve_t_sc"]
-        res["pve_t_sc_ratio_detected_vs_gt_silhouette"] = d / g if g and d else None
-        g2 = res["gt_parts"]["pve_t_sc"]
-        res["pve_t_sc_ratio_detected_vs_gt_parts"] = d / g2 if g2 and d else None
+        g, g2 = (res.get(k, {}).get("pve_t_sc") for k in ("gt_silhouette", "gt_parts"))
+        for p in parts:
+            d = res[f"detected-{p}"]["pve_t_sc"]
+            res[f"pve_t_sc_ratio_detected-{p}_vs_gt_silhouette"] = d / g if g and d else None
+            res[f"pve_t_sc_ratio_detected-{p}_vs_gt_parts"] = d / g2 if g2 and d else None
     json.dump(res, sys.stdout, indent=1)
     print()
 

@@ -50,12 +50,14 @@ from everybody.io_utils import atomic_write_json
 __all__ = ["PhotoConfig", "detect_photos", "PHOTOS_LOG", "person_stem"]
 
 PHOTOS_LOG = "photos.json"
-PartsMode = Literal["auto", "silhouette", "keypoints"]
+PartsMode = Literal["auto", "silhouette", "keypoints", "net"]
+PARTS_MODES: tuple[str, ...] = ("auto", "silhouette", "keypoints", "net")
 # "auto" derives six parts where the torso is seen (both shoulders and both hips labelled),
 # else keeps the silhouette: without hips (a portrait cut at the waist) the torso / arm split
 # would be guesswork. On the validation renders derived parts beat the silhouette
 # (README, "Part masks from a photo").
 _TORSO_JOINTS = (5, 6, 11, 12)
+AUTO_PARTS = "keypoints"  # what "auto" uses where the torso is seen
 
 
 @dataclass(frozen=True)
@@ -106,12 +108,37 @@ def _camera(photo: Any, cfg: PhotoConfig) -> tuple[np.ndarray, str]:
     return K, src
 
 
-def mask_of(person: Person, mode: PartsMode) -> np.ndarray:
+def masks_of(rgb: np.ndarray, people: Sequence[Person], mode: PartsMode) -> list[np.ndarray]:
+    """The mask written for each person of one photo (rgb (H, W, 3) uint8): bool silhouette or uint8
+    six-part labels, by ``mode`` (module docstring); the segmenter runs once on all its people."""
+    modes = [_resolve(p, mode) for p in people]
+    out: list[np.ndarray | None] = [None] * len(people)
+    net_people = [k for k, m in enumerate(modes) if m == "net"]
+    if net_people:
+        from everybody.parts_net.model import load_default, segment_people  # on use: loads torch
+
+        maps = segment_people(load_default(), rgb, [(people[k].mask, people[k].keypoints, people[k].bbox) for k in net_people])
+        for k, m in zip(net_people, maps, strict=True):
+            out[k] = m
+    for k, (p, m) in enumerate(zip(people, modes, strict=True)):
+        if m == "silhouette":
+            out[k] = p.mask
+        elif m == "keypoints":
+            out[k] = parts_from_keypoints(p.mask, p.keypoints)
+    return out  # type: ignore[return-value]
+
+
+def mask_of(person: Person, mode: PartsMode, rgb: np.ndarray | None = None) -> np.ndarray:
+    """``masks_of`` for one person (``rgb`` is needed by the "net" mode only)."""
+    if _resolve(person, mode) == "net" and rgb is None:
+        raise ValueError("parts 'net': the segmenter needs the photo's RGB")
+    return masks_of(rgb if rgb is not None else np.zeros((*person.mask.shape, 3), np.uint8), [person], mode)[0]
+
+
+def _resolve(person: Person, mode: PartsMode) -> str:
     if mode == "auto":
-        mode = "keypoints" if bool((person.keypoints[list(_TORSO_JOINTS), 2] > 0).all()) else "silhouette"
-    if mode == "silhouette":
-        return person.mask
-    return parts_from_keypoints(person.mask, person.keypoints)
+        return AUTO_PARTS if bool((person.keypoints[list(_TORSO_JOINTS), 2] > 0).all()) else "silhouette"
+    return mode
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
@@ -255,7 +282,8 @@ def _write_people(writer: Any, photo: Any, people: list[Person], stem: str, cfg:
     K, cam_src = _camera(photo, cfg)
     data = _jpeg(photo.rgb, cfg.jpeg_quality)
     first: Path | None = None
-    for k, person in enumerate(people, start=1):
+    masks = masks_of(photo.rgb, people, cfg.parts)
+    for k, (person, mask) in enumerate(zip(people, masks, strict=True), start=1):
         s = person_stem(stem, k)
         extras = {
             "image": {"source": str(photo.path), "camera_source": cam_src, "photo_scale": round(float(photo.scale), 6)},
@@ -264,7 +292,6 @@ def _write_people(writer: Any, photo: Any, people: list[Person], stem: str, cfg:
                 "score": round(float(person.score), 4),
             },
         }
-        mask = mask_of(person, cfg.parts)
         if first is None:
             writer.add(s, person.keypoints, person.bbox, W, H, K=K, image=data, mask=mask, file_name=s + ".jpg",
                        replace=True, extras=extras)  # fmt: skip

@@ -2,7 +2,7 @@
 
 Modules: ``app`` (the Typer app, ``--threads``, the entry point ``main``), ``options`` (checks of
 option values), ``data`` (synth, detect, convert), ``fitting`` (fit, label), ``runs`` (train,
-eval, benchmark, demo). The command table below fixes the order of ``everybody --help``.
+train-parts, eval, benchmark, demo). The command table below fixes the order of ``everybody --help``.
 
 Start-up time: each command imports the library when it runs (the imports marked "on use: CLI
 start-up"). ``everybody --help`` and ``everybody CMD --help`` then load Typer only, 0.25 s; the
@@ -15,12 +15,13 @@ from __future__ import annotations
 from everybody.cli.app import app, main
 from everybody.cli.data import convert_cmd, detect, synth
 from everybody.cli.fitting import fit, label
-from everybody.cli.runs import benchmark, demo, eval_cmd, train
+from everybody.cli.runs import benchmark, demo, eval_cmd, train, train_parts
 
 __all__ = ["app", "main"]
 
 app.command()(synth)
 app.command()(train)
+app.command(name="train-parts")(train_parts)
 app.command()(detect)
 app.command()(fit)
 app.command()(label)

@@ -56,8 +56,8 @@ def synth(
 
 def check_photo_options(focal: float | None, parts: str, max_people: int, max_side: int) -> None:
     """Usage errors of --focal / --parts / --max-people / --max-side, before the library loads."""
-    if parts not in ("auto", "silhouette", "keypoints"):
-        fail(ValueError(f"--parts {parts!r}: expected 'auto', 'silhouette' or 'keypoints'"))
+    if parts not in ("auto", "silhouette", "keypoints", "net"):
+        fail(ValueError(f"--parts {parts!r}: expected 'auto', 'silhouette', 'keypoints' or 'net'"))
     if focal is not None and not focal > 0:
         fail(ValueError(f"--focal {focal}: expected a focal length in pixels > 0"))
     if max_people < 1 or max_side < 64:
@@ -78,7 +78,7 @@ def detect(
     images: list[Path] = typer.Argument(..., help="photos and/or folders of photos"),
     out: Path = typer.Option(..., help="dataset directory to write (FORMAT.md)"),
     focal: float = typer.Option(None, help="focal length in pixels of the original photos (default: EXIF, else max(W, H))"),
-    parts: str = typer.Option("auto", help="mask per person: auto | keypoints (six parts from the silhouette and keypoints) | silhouette"),
+    parts: str = typer.Option("auto", help="mask per person: auto | keypoints (six parts from the silhouette and keypoints) | net (six parts by the shipped segmenter) | silhouette"),
     max_people: int = typer.Option(6, help="people per photo at most"),
     max_side: int = typer.Option(2048, help="photos are downscaled to this longest side"),
 ) -> None:

@@ -50,7 +50,7 @@ def fit(
     mesh_format: str = typer.Option("obj", help="photos: mesh files as obj | ply | glb (metres, Y up)"),
     height: float = typer.Option(None, help="photos: the person's true height in metres (fixes the scale)"),
     focal: float = typer.Option(None, help="photos: focal length in pixels (default: EXIF, else max(W, H))"),
-    parts: str = typer.Option("auto", help="photos: mask per person, auto | keypoints | silhouette"),
+    parts: str = typer.Option("auto", help="photos: mask per person, auto | keypoints | net | silhouette"),
     max_people: int = typer.Option(6, help="photos: people per photo at most"),
     recover: bool = typer.Option(True, "--recover/--no-recover",
                                  help="refit the items whose fit did not converge from other starts"),

@@ -1,4 +1,4 @@
-"""Training and evaluation commands: ``everybody train``, ``eval``, ``benchmark`` and ``demo``."""
+"""Training and evaluation commands: ``everybody train``, ``train-parts``, ``eval``, ``benchmark`` and ``demo``."""
 
 from __future__ import annotations
 
@@ -60,6 +60,37 @@ def train(
         fail(e)
     except RuntimeError as e:  # torch.load of a file that is not a checkpoint
         fail(ValueError(f"{cfg.out if resume else init}: not a usable checkpoint ({' '.join(str(e).split())[:200]})"))
+    typer.echo(f"checkpoint: {path}")
+
+
+def train_parts(
+    data: str = typer.Option(..., help="dataset directories with RGB images and six-part masks, comma-separated"),
+    out: Path = typer.Option(..., help="checkpoint path (a rerun resumes it)"),
+    val: Path = typer.Option(None, help="a validation dataset, scored every --val-every steps (never trained on)"),
+    steps: int = typer.Option(None, help="training steps"),
+    batch: int = typer.Option(None, help="batch size"),
+    lr: float = typer.Option(None, help="peak learning rate (AdamW, warm-up then cosine)"),
+    seed: int = typer.Option(None, help="random seed"),
+    max_items: int = typer.Option(None, help="use at most this many items of each dataset"),
+) -> None:
+    """Train the part segmenter (six parts inside a silhouette, from RGB + keypoints) used by --parts net."""
+    from everybody.parts_net.train import PartsTrainConfig  # on use: CLI start-up
+    from everybody.parts_net.train import train_parts as run_train_parts
+
+    check_range("--steps", steps, 1, None)
+    check_range("--batch", batch, 1, 4096)
+    check_lr("--lr", lr)
+    check_range("--seed", seed, 0, 2**63 - 1)
+    check_range("--max-items", max_items, 1, None)
+    over = {"steps": steps, "batch_size": batch, "lr": lr, "seed": seed, "max_items": max_items}
+    cfg = replace(PartsTrainConfig(data=[d for d in data.split(",") if d], out=str(out), val=str(val) if val else None),
+                  **{k: v for k, v in over.items() if v is not None})  # fmt: skip
+    try:
+        path = run_train_parts(cfg)
+    except (ValueError, OSError, EOFError, pickle.UnpicklingError) as e:
+        fail(e)
+    except RuntimeError as e:  # torch.load of a file that is not a checkpoint
+        fail(ValueError(f"{out}: not a usable checkpoint ({' '.join(str(e).split())[:200]})"))
     typer.echo(f"checkpoint: {path}")
 
 

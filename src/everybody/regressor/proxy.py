@@ -56,6 +56,7 @@ __all__ = [
     "RGB_CHANNELS",
     "crop_boxes",
     "crop_labels",
+    "crop_rgb",
     "crop_pixel_centres",
     "encode_proxy",
     "cam_to_translation",
@@ -136,7 +137,7 @@ def _heatmaps(keypoints: Tensor, boxes: Tensor, crop_size: int, sigma: float) ->
     return gy[..., :, None] * gx[..., None, :]
 
 
-def _crop_rgb(images: Tensor, boxes: Tensor, crop_size: int) -> Tensor:
+def crop_rgb(images: Tensor, boxes: Tensor, crop_size: int) -> Tensor:
     """(B, H, W, 3) uint8 -> (B, 3, S, S) float, (x - 127) / 128, bilinear, 0 outside the image."""
     B, H, W, _ = images.shape
     img = (images.permute(0, 3, 1, 2).to(torch.float32) - 127.0) / 128.0
@@ -195,7 +196,7 @@ def encode_proxy(
     if images is not None:
         if images.ndim != 4 or images.shape[0] != B or images.shape[-1] != 3:
             raise ValueError(f"images: expected (B={B}, H, W, 3) uint8 RGB, got {tuple(images.shape)}")
-        parts.append(_crop_rgb(images.to(keypoints.device), boxes, crop_size))
+        parts.append(crop_rgb(images.to(keypoints.device), boxes, crop_size))
     return torch.cat(parts, 1)
 
 

@@ -1,0 +1,5 @@
+"""The learned part segmenter (``model``: network, inference, checkpoints; ``train``: its training).
+
+``everybody train-parts`` trains it on synthetic renders; ``--parts net`` (``everybody detect`` and
+``everybody fit`` on photos) uses the shipped one, ``everybody/weights/parts.pt``.
+"""
