@@ -116,3 +116,14 @@ def test_training_resumes_to_the_same_weights(tiny, tmp_path):
     assert torch.equal(pn.load(small)(x), a(x))
     with pytest.raises(ValueError, match="other settings"):
         train_parts(replace(base, lr=1e-1), progress=False)
+
+
+def test_cli_train_parts_errors(tmp_path):
+    from typer.testing import CliRunner
+
+    from everybody.cli import app
+
+    r = CliRunner().invoke(app, ["train-parts", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "p.pt")])
+    assert r.exit_code == 2 and "nowhere" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(app, ["train-parts", "--data", str(tmp_path), "--out", str(tmp_path / "p.pt"), "--steps", "0"])
+    assert r.exit_code == 2 and "--steps" in r.output
