@@ -127,3 +127,46 @@ def test_cli_train_parts_errors(tmp_path):
     assert r.exit_code == 2 and "nowhere" in r.output and "Traceback" not in r.output
     r = CliRunner().invoke(app, ["train-parts", "--data", str(tmp_path), "--out", str(tmp_path / "p.pt"), "--steps", "0"])
     assert r.exit_code == 2 and "--steps" in r.output
+
+
+@pytest.fixture(scope="module")
+def renders(tmp_path_factory):
+    root = tmp_path_factory.mktemp("renders") / "standard"
+    generate(root, split="standard", n=3, seed=11, config=SynthConfig(image_size=256, batch_size=3, clean=True),
+             progress=False)  # fmt: skip
+    return root
+
+
+def _people(root):
+    from everybody.data import Dataset
+    from everybody.detect import Person
+
+    ds = Dataset(root)
+    for i in range(len(ds)):
+        it = ds.item(i)
+        truth = ds.load_mask(i)[0]
+        yield ds.load_image(i), truth, Person(keypoints=it.keypoints, scores=np.ones(17), mask=truth > 0, bbox=it.bbox, score=1.0)
+
+
+def test_shipped_segmenter_labels_renders(renders):
+    from everybody.metrics import miou
+    from everybody.photos import masks_of
+
+    for rgb, truth, person in _people(renders):
+        (pm,) = masks_of(rgb, [person], "net")
+        assert pm.source == "net" and pm.agreement >= pn.MIN_AGREEMENT
+        assert (pm.mask[truth == 0] == 0).all()
+        iou = float(miou(torch.from_numpy(pm.mask[None].astype(np.int64)), torch.from_numpy(truth[None].astype(np.int64)))[0])
+        assert iou > 0.7, iou  # validation: 0.85 on average
+
+
+def test_segmenter_that_disagrees_with_the_keypoints_is_not_used(renders, monkeypatch):
+    from everybody import photos
+    from everybody.data.parts_from_keypoints import parts_from_keypoints
+
+    # a segmenter gone astray: everything labelled head
+    monkeypatch.setattr(pn, "segment_people", lambda net, rgb, people: [np.where(p[0], 1, 0).astype(np.uint8) for p in people])
+    rgb, truth, person = next(_people(renders))
+    (pm,) = photos.masks_of(rgb, [person], "net")
+    assert pm.source == "keypoints" and pm.agreement < pn.MIN_AGREEMENT
+    assert np.array_equal(pm.mask, parts_from_keypoints(person.mask, person.keypoints))

@@ -47,7 +47,7 @@ from everybody.data.photo import PhotoError, collect_photos, read_photo
 from everybody.detect import DetectConfig, Person, PersonDetector
 from everybody.io_utils import atomic_write_json
 
-__all__ = ["PhotoConfig", "detect_photos", "PHOTOS_LOG", "person_stem"]
+__all__ = ["PhotoConfig", "PersonMask", "detect_photos", "masks_of", "mask_of", "PHOTOS_LOG", "PARTS_MODES", "person_stem"]
 
 PHOTOS_LOG = "photos.json"
 PartsMode = Literal["auto", "silhouette", "keypoints", "net"]
@@ -108,31 +108,53 @@ def _camera(photo: Any, cfg: PhotoConfig) -> tuple[np.ndarray, str]:
     return K, src
 
 
-def masks_of(rgb: np.ndarray, people: Sequence[Person], mode: PartsMode) -> list[np.ndarray]:
-    """The mask written for each person of one photo (rgb (H, W, 3) uint8): bool silhouette or uint8
-    six-part labels, by ``mode`` (module docstring); the segmenter runs once on all its people."""
+@dataclass(frozen=True)
+class PersonMask:
+    """The mask written for one person: ``mask`` (H, W) bool silhouette or uint8 six-part labels;
+    ``source``: "silhouette", "keypoints" or "net"; ``agreement``: the segmenter's mean part IoU
+    with the keypoint rule's map (None where the segmenter did not run)."""
+
+    mask: np.ndarray
+    source: str
+    agreement: float | None = None
+
+
+def masks_of(rgb: np.ndarray, people: Sequence[Person], mode: PartsMode) -> list[PersonMask]:
+    """The masks of the people of one photo (rgb (H, W, 3) uint8), by ``mode`` (module docstring).
+
+    The segmenter runs once on all the photo's people; a map of it that agrees with the keypoint
+    rule's map at a mean part IoU below ``parts_net.model.MIN_AGREEMENT`` is replaced by the rule's.
+    """
     modes = [_resolve(p, mode) for p in people]
-    out: list[np.ndarray | None] = [None] * len(people)
+    out: list[PersonMask | None] = [None] * len(people)
+    for k, (p, m) in enumerate(zip(people, modes, strict=True)):
+        if m == "silhouette":
+            out[k] = PersonMask(p.mask, "silhouette")
+        else:
+            out[k] = PersonMask(parts_from_keypoints(p.mask, p.keypoints), "keypoints")
     net_people = [k for k, m in enumerate(modes) if m == "net"]
     if net_people:
-        from everybody.parts_net.model import load_default, segment_people  # on use: loads torch
+        from everybody.parts_net.model import (  # on use: torch
+            MIN_AGREEMENT,
+            agreement,
+            load_default,
+            segment_people,
+        )
 
         maps = segment_people(load_default(), rgb, [(people[k].mask, people[k].keypoints, people[k].bbox) for k in net_people])
         for k, m in zip(net_people, maps, strict=True):
-            out[k] = m
-    for k, (p, m) in enumerate(zip(people, modes, strict=True)):
-        if m == "silhouette":
-            out[k] = p.mask
-        elif m == "keypoints":
-            out[k] = parts_from_keypoints(p.mask, p.keypoints)
+            rule = out[k].mask  # type: ignore[union-attr]
+            a = agreement(m, rule)
+            score = round(a, 4) if np.isfinite(a) else None
+            out[k] = PersonMask(m, "net", score) if score is not None and a >= MIN_AGREEMENT else PersonMask(rule, "keypoints", score)
     return out  # type: ignore[return-value]
 
 
 def mask_of(person: Person, mode: PartsMode, rgb: np.ndarray | None = None) -> np.ndarray:
-    """``masks_of`` for one person (``rgb`` is needed by the "net" mode only)."""
+    """The mask of ``masks_of`` for one person (``rgb`` is needed by the "net" mode only)."""
     if _resolve(person, mode) == "net" and rgb is None:
         raise ValueError("parts 'net': the segmenter needs the photo's RGB")
-    return masks_of(rgb if rgb is not None else np.zeros((*person.mask.shape, 3), np.uint8), [person], mode)[0]
+    return masks_of(rgb if rgb is not None else np.zeros((*person.mask.shape, 3), np.uint8), [person], mode)[0].mask
 
 
 def _resolve(person: Person, mode: PartsMode) -> str:
@@ -283,15 +305,19 @@ def _write_people(writer: Any, photo: Any, people: list[Person], stem: str, cfg:
     data = _jpeg(photo.rgb, cfg.jpeg_quality)
     first: Path | None = None
     masks = masks_of(photo.rgb, people, cfg.parts)
-    for k, (person, mask) in enumerate(zip(people, masks, strict=True), start=1):
+    for k, (person, pm) in enumerate(zip(people, masks, strict=True), start=1):
         s = person_stem(stem, k)
+        mask = pm.mask
         extras = {
             "image": {"source": str(photo.path), "camera_source": cam_src, "photo_scale": round(float(photo.scale), 6)},
             "annotation": {
                 "keypoint_scores": [round(float(v), 4) for v in person.scores],
                 "score": round(float(person.score), 4),
+                "parts_source": pm.source,
             },
         }
+        if pm.agreement is not None:
+            extras["annotation"]["parts_agreement"] = pm.agreement
         if first is None:
             writer.add(s, person.keypoints, person.bbox, W, H, K=K, image=data, mask=mask, file_name=s + ".jpg",
                        replace=True, extras=extras)  # fmt: skip

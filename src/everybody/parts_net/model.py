@@ -32,8 +32,8 @@ from torch import Tensor, nn
 from everybody.body.parts import NUM_PARTS, SILHOUETTE
 from everybody.regressor.proxy import PROXY_CHANNELS, RGB_CHANNELS, crop_boxes, crop_labels, encode_proxy
 
-__all__ = ["PartsNetConfig", "PartsNet", "encode_input", "segment", "segment_people", "load", "load_default",
-           "default_path", "CHECKPOINT_FORMAT"]  # fmt: skip
+__all__ = ["PartsNetConfig", "PartsNet", "encode_input", "segment", "segment_people", "agreement", "load",
+           "load_default", "default_path", "CHECKPOINT_FORMAT", "MIN_AGREEMENT"]  # fmt: skip
 
 CHECKPOINT_FORMAT = "everybody-parts-net/1"
 
@@ -176,6 +176,22 @@ def segment_people(net: PartsNet, rgb: np.ndarray, people: Sequence[tuple[np.nda
 def segment(net: PartsNet, rgb: np.ndarray, mask: np.ndarray, keypoints: np.ndarray, bbox: np.ndarray) -> np.ndarray:
     """One person's (H, W) uint8 part label map (``segment_people`` for one person)."""
     return segment_people(net, rgb, [(mask, keypoints, bbox)])[0]
+
+
+MIN_AGREEMENT = 0.45  # photos: the least mean part IoU with the keypoint rule's map for the segmenter's to be used
+
+
+def agreement(parts: np.ndarray, reference: np.ndarray) -> float:
+    """Mean part IoU (``metrics.miou``) of two (H, W) label maps; NaN when neither has a part.
+
+    Photos check the segmenter's map against the geometric rule's (``parts_from_keypoints``): on the
+    validation renders they agree at a mean part IoU of 0.50 at least (median 0.77), while on a
+    photo unlike the renders (a dark uniform, a portrait) the segmenter can go astray (0.05 on
+    matplotlib's Grace Hopper).
+    """
+    from everybody.metrics import miou  # on use: keeps this module's import light
+
+    return float(miou(torch.from_numpy(parts[None].astype(np.int64)), torch.from_numpy(reference[None].astype(np.int64)))[0])
 
 
 def default_path() -> Path:
