@@ -7,16 +7,20 @@ person per image), stem ``<photo stem>_p<k>`` with k = 1, 2, ... by decreasing b
 
 * ``images/<stem>.jpg``: the photo as read (people of one photo share the pixels, as hard links
   where the file system allows);
-* ``masks/<stem>.png``: six parts derived from the person's silhouette and keypoints
-  (``everybody.data.parts_from_keypoints``) where the torso is seen, both shoulders and both
-  hips (``parts="auto"``, the default), else the silhouette (255); ``parts="keypoints"`` / ``"silhouette"`` force one;
+* ``masks/<stem>.png``: where the torso is seen, both shoulders and both hips (``parts="auto"``,
+  the default), six parts inside the person's silhouette by the learned segmenter
+  (``everybody.parts_net``), or by the keypoint rule (``everybody.data.parts_from_keypoints``)
+  where the segmenter's map disagrees with the rule's; else the silhouette (255).
+  ``parts="net"`` / ``"keypoints"`` / ``"silhouette"`` force one;
 * annotations.json: COCO-17 keypoints with v from BlazePose's visibilities, the bbox, and the
   camera: ``--focal`` (pixels of the original photo) if given, else the EXIF focal length,
   else f = max(W, H) pixels (about 53 degrees across the longer side, as
   ``regressor.default_intrinsics``), principal point at the centre.
   Extensions (README): ``images[].source`` (the photo's path), ``images[].camera_source``
   ("--focal" | "exif" | "default"), ``images[].photo_scale`` (dataset pixels per original
-  pixel), ``annotations[].keypoint_scores`` (17 visibilities) and ``annotations[].score``.
+  pixel), ``annotations[].keypoint_scores`` (17 visibilities), ``annotations[].score``,
+  ``annotations[].parts_source`` ("net" | "keypoints" | "silhouette") and, where the segmenter
+  ran, ``annotations[].parts_agreement``.
 * ``photos.json``: one record per photo (source, status "ok" | "no_person" | "failed", error,
   the stems of its people). A photo is identified by its path, size and modification time and
   the settings (``PhotoConfig``), so a rerun skips photos already done and redoes changed ones
@@ -46,18 +50,20 @@ from everybody.data.parts_from_keypoints import parts_from_keypoints
 from everybody.data.photo import PhotoError, collect_photos, read_photo
 from everybody.detect import DetectConfig, Person, PersonDetector
 from everybody.io_utils import atomic_write_json
+from everybody.parts_net import DEFAULT_WEIGHTS
 
 __all__ = ["PhotoConfig", "PersonMask", "detect_photos", "masks_of", "mask_of", "PHOTOS_LOG", "PARTS_MODES", "person_stem"]
 
 PHOTOS_LOG = "photos.json"
 PartsMode = Literal["auto", "silhouette", "keypoints", "net"]
 PARTS_MODES: tuple[str, ...] = ("auto", "silhouette", "keypoints", "net")
-# "auto" derives six parts where the torso is seen (both shoulders and both hips labelled),
-# else keeps the silhouette: without hips (a portrait cut at the waist) the torso / arm split
-# would be guesswork. On the validation renders derived parts beat the silhouette
-# (README, "Part masks from a photo").
+# "auto" gives six parts where the torso is seen (both shoulders and both hips labelled): the
+# segmenter's, checked against the keypoint rule's (``masks_of``); else it keeps the silhouette:
+# without hips (a portrait cut at the waist) the torso / arm split would be guesswork. On the
+# validation renders the segmenter's parts beat the rule's, which beat the silhouette
+# (docs/photos.md, "Part masks from a photo").
 _TORSO_JOINTS = (5, 6, 11, 12)
-AUTO_PARTS = "keypoints"  # what "auto" uses where the torso is seen
+AUTO_PARTS = "net"  # what "auto" uses where the torso is seen
 
 
 @dataclass(frozen=True)
@@ -78,9 +84,14 @@ def person_stem(photo_stem: str, k: int) -> str:
 
 
 def _settings_hash(cfg: PhotoConfig) -> str:
-    """8 hex digits of the settings that change what is written for a photo."""
+    """8 hex digits of the settings that change what is written for a photo (with the segmenter's
+    weights where it may run)."""
     d = asdict(cfg)
     d.pop("flush_every", None)
+    if cfg.parts in ("auto", "net"):
+        d["auto_parts"] = AUTO_PARTS
+        w = DEFAULT_WEIGHTS
+        d["segmenter"] = hashlib.sha1(w.read_bytes()).hexdigest()[:12] if w.is_file() else None
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:8]
 
 

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from everybody.body.parts import NUM_PARTS, SILHOUETTE
+from everybody.parts_net import DEFAULT_WEIGHTS
 from everybody.regressor.proxy import PROXY_CHANNELS, RGB_CHANNELS, crop_boxes, crop_labels, encode_proxy
 
 __all__ = ["PartsNetConfig", "PartsNet", "encode_input", "segment", "segment_people", "agreement", "load",
@@ -196,7 +197,7 @@ def agreement(parts: np.ndarray, reference: np.ndarray) -> float:
 
 def default_path() -> Path:
     """The shipped segmenter, ``everybody/weights/parts.pt``."""
-    return Path(__file__).resolve().parent.parent / "weights" / "parts.pt"
+    return DEFAULT_WEIGHTS
 
 
 def load(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> PartsNet:
