@@ -52,11 +52,10 @@ from everybody.detect import DetectConfig, Person, PersonDetector
 from everybody.io_utils import atomic_write_json
 from everybody.parts_net import DEFAULT_WEIGHTS
 
-__all__ = ["PhotoConfig", "PersonMask", "detect_photos", "masks_of", "mask_of", "PHOTOS_LOG", "PARTS_MODES", "person_stem"]
+__all__ = ["PhotoConfig", "PersonMask", "detect_photos", "masks_of", "mask_of", "PHOTOS_LOG", "person_stem"]
 
 PHOTOS_LOG = "photos.json"
 PartsMode = Literal["auto", "silhouette", "keypoints", "net"]
-PARTS_MODES: tuple[str, ...] = ("auto", "silhouette", "keypoints", "net")
 # "auto" gives six parts where the torso is seen (both shoulders and both hips labelled): the
 # segmenter's, checked against the keypoint rule's (``masks_of``); else it keeps the silhouette:
 # without hips (a portrait cut at the waist) the torso / arm split would be guesswork. On the
