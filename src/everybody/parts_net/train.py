@@ -92,11 +92,23 @@ class PartData:
         return int(self.rgb.shape[0])
 
 
-def _load_one(ds: Dataset, i: int) -> tuple[np.ndarray, np.ndarray] | None:
-    labels, kind = ds.load_mask(i)
+def _load_one(ds: Dataset, i: int, cfg: PartsNetConfig, R: int) -> tuple[Tensor, Tensor, Tensor] | None:
+    """Item i's context crop: RGB (R, R, 3) uint8, labels (R, R) uint8, keypoints (17, 3) in crop
+    pixels; None without a six-part mask. Cropping here keeps memory bounded by the crops."""
+    lab, kind = ds.load_mask(i)
     if kind != "parts":
         return None
-    return ds.load_image(i), labels
+    item = ds.item(i)
+    box = crop_boxes(torch.as_tensor(item.bbox, dtype=torch.float32)[None], margin=cfg.box_margin)
+    ctx = torch.cat([box[:, :2], box[:, 2:] * CONTEXT], 1)
+    rgb = crop_rgb(torch.from_numpy(np.array(ds.load_image(i)))[None], ctx, R)[0]  # (3, R, R), (x - 127) / 128
+    rgb = (rgb * 128 + 127).round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0)
+    labels = crop_labels(torch.from_numpy(np.array(lab, np.uint8))[None], ctx, R)[0]
+    kp = torch.as_tensor(item.keypoints, dtype=torch.float32).clone()
+    cx, cy, size = (float(v) for v in ctx[0])
+    kp[:, 0] = (kp[:, 0] - (cx - size / 2)) * R / size
+    kp[:, 1] = (kp[:, 1] - (cy - size / 2)) * R / size
+    return rgb, labels, kp
 
 
 def load_part_data(roots: Sequence[str], cfg: PartsNetConfig, max_items: int | None = None, workers: int = 4,
@@ -108,23 +120,14 @@ def load_part_data(roots: Sequence[str], cfg: PartsNetConfig, max_items: int | N
         ds = Dataset(root)
         n = len(ds) if max_items is None else min(len(ds), max_items)
         with ThreadPoolExecutor(max(1, workers)) as pool:
-            loaded = list(tqdm(pool.map(_load_one, [ds] * n, range(n)), total=n, disable=not progress,
-                               desc=f"load {Path(root).name}", unit="item"))  # fmt: skip
-        keep = [i for i in range(n) if loaded[i] is not None]
-        for i in keep:  # one item at a time: the images may differ in size
-            img, lab = loaded[i]
-            item = ds.item(i)
-            box = crop_boxes(torch.as_tensor(item.bbox, dtype=torch.float32)[None], margin=cfg.box_margin)
-            ctx = torch.cat([box[:, :2], box[:, 2:] * CONTEXT], 1)
-            rgb = crop_rgb(torch.from_numpy(np.array(img))[None], ctx, R)[0]  # (3, R, R), (x - 127) / 128
-            rgbs.append((rgb * 128 + 127).round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0))
-            labs.append(crop_labels(torch.from_numpy(np.array(lab, np.uint8))[None], ctx, R)[0])
-            kp = torch.as_tensor(item.keypoints, dtype=torch.float32).clone()
-            s = R / float(ctx[0, 2])
-            kp[:, 0] = (kp[:, 0] - (float(ctx[0, 0]) - float(ctx[0, 2]) / 2)) * s
-            kp[:, 1] = (kp[:, 1] - (float(ctx[0, 1]) - float(ctx[0, 2]) / 2)) * s
-            kps.append(kp)
-            sources.append((str(root), item.stem))
+            loaded = list(tqdm(pool.map(_load_one, [ds] * n, range(n), [cfg] * n, [R] * n), total=n,
+                               disable=not progress, desc=f"load {Path(root).name}", unit="item"))  # fmt: skip
+        for i, got in enumerate(loaded):
+            if got is not None:
+                rgbs.append(got[0])
+                labs.append(got[1])
+                kps.append(got[2])
+                sources.append((str(root), ds.item(i).stem))
     if not rgbs:
         raise DataError(f"{', '.join(map(str, roots))}: no item with an image and a six-part mask")
     return PartData(torch.stack(rgbs), torch.stack(labs), torch.stack(kps),
