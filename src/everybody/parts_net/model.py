@@ -21,7 +21,6 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,11 +29,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from everybody.body.parts import NUM_PARTS, SILHOUETTE
+from everybody.checkpoints import load_state, read_checkpoint
 from everybody.parts_net import DEFAULT_WEIGHTS
 from everybody.regressor.proxy import PROXY_CHANNELS, RGB_CHANNELS, crop_boxes, crop_labels, encode_proxy
 
 __all__ = ["PartsNetConfig", "PartsNet", "encode_input", "segment", "segment_people", "agreement", "load",
-           "load_default", "default_path", "CHECKPOINT_FORMAT", "MIN_AGREEMENT"]  # fmt: skip
+           "load_default", "CHECKPOINT_FORMAT", "MIN_AGREEMENT"]  # fmt: skip
 
 CHECKPOINT_FORMAT = "everybody-parts-net/1"
 
@@ -169,9 +169,9 @@ def segment_people(net: PartsNet, rgb: np.ndarray, people: Sequence[tuple[np.nda
     boxes = crop_boxes(torch.as_tensor(np.stack([p[2] for p in people]), dtype=torch.float32), margin=cfg.box_margin)
     kp = torch.as_tensor(np.stack([p[1] for p in people]), dtype=torch.float32)
     img = torch.from_numpy(rgb if rgb.flags.writeable and rgb.flags.c_contiguous else rgb.copy())[None].expand(B, H, W, 3)
-    sil = torch.from_numpy(np.stack([p[0] for p in people]).astype(bool))
-    logits = net(encode_input(img, sil, kp, boxes, cfg))
-    return [_to_image(logits[k], boxes[k], people[k][0].astype(bool)) for k in range(B)]
+    masks = np.stack([p[0] for p in people]).astype(bool)
+    logits = net(encode_input(img, torch.from_numpy(masks), kp, boxes, cfg))
+    return [_to_image(logits[k], boxes[k], masks[k]) for k in range(B)]
 
 
 def segment(net: PartsNet, rgb: np.ndarray, mask: np.ndarray, keypoints: np.ndarray, bbox: np.ndarray) -> np.ndarray:
@@ -195,27 +195,13 @@ def agreement(parts: np.ndarray, reference: np.ndarray) -> float:
     return float(miou(torch.from_numpy(parts[None].astype(np.int64)), torch.from_numpy(reference[None].astype(np.int64)))[0])
 
 
-def default_path() -> Path:
-    """The shipped segmenter, ``everybody/weights/parts.pt``."""
-    return DEFAULT_WEIGHTS
-
-
 def load(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> PartsNet:
     """A PartsNet (eval mode) from a checkpoint written by ``everybody train-parts``."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: part segmenter checkpoint not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # corrupted / not a torch file
-        raise ValueError(f"{path}: not a readable part segmenter checkpoint ({type(e).__name__}: {e})") from None
+    ckpt = read_checkpoint(path, "part segmenter")
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: format: expected {CHECKPOINT_FORMAT!r} (a checkpoint of everybody train-parts)")
     net = PartsNet(PartsNetConfig.from_dict(dict(ckpt["config"]), str(path)))
-    try:
-        net.load_state_dict(ckpt["model"])
-    except RuntimeError as e:
-        raise ValueError(f"{path}: model: state dict does not match its config ({str(e).splitlines()[0]})") from None
+    load_state(net, ckpt["model"], path)
     return net.to(device).eval()
 
 
@@ -223,10 +209,10 @@ _DEFAULT: PartsNet | None = None
 
 
 def load_default() -> PartsNet:
-    """The shipped segmenter (loaded once per process)."""
+    """The shipped segmenter, ``everybody/weights/parts.pt`` (loaded once per process)."""
     global _DEFAULT
     if _DEFAULT is None:
-        _DEFAULT = load(default_path())
+        _DEFAULT = load(DEFAULT_WEIGHTS)
     return _DEFAULT
 
 

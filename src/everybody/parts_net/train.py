@@ -38,8 +38,10 @@ from tqdm import tqdm
 
 from everybody.body.keypoints import COCO17_FLIP
 from everybody.body.parts import FLIP_LABELS, NUM_PARTS, SILHOUETTE, UNKNOWN
+from everybody.checkpoints import export_weights, read_checkpoint, save_checkpoint
 from everybody.data.dataset import Dataset
 from everybody.data.errors import DataError
+from everybody.metrics import confusion_matrix, ious_from_confusion
 from everybody.parts_net.model import CHECKPOINT_FORMAT, PartsNet, PartsNetConfig, checkpoint, encode_input
 from everybody.regressor.proxy import crop_boxes, crop_labels, crop_rgb
 
@@ -147,6 +149,16 @@ def _silhouette_noise(sil: Tensor, radius: Tensor) -> Tensor:
     return torch.where(sil == UNKNOWN, sil, res)
 
 
+def _crop_targets(labels: Tensor, boxes: Tensor, S: int) -> tuple[Tensor, Tensor]:
+    """Crops of context-crop label maps for ``boxes``: the input silhouette (B, S, S) uint8
+    (``SILHOUETTE`` on the body, 0 background, 254 outside the image) and the target (B, S, S)
+    int64 (part 0..5 on the body, -1 elsewhere)."""
+    target = crop_labels(labels, boxes, S)
+    body = (target >= 1) & (target <= NUM_PARTS)
+    sil = torch.where(body, SILHOUETTE, target).to(torch.uint8)
+    return sil, torch.where(body, target.long() - 1, -1)
+
+
 def augment(data: PartData, idx: Tensor, cfg: PartsTrainConfig, g: torch.Generator) -> tuple[Tensor, Tensor]:
     """(input (B, 27, S, S), target (B, S, S) int64 part 0..5 or -1 where not a body pixel) of the items idx."""
     S = cfg.net.crop_size
@@ -168,8 +180,7 @@ def augment(data: PartData, idx: Tensor, cfg: PartsTrainConfig, g: torch.Generat
     kp[..., :2] += torch.randn(B, 17, 2, generator=g) * (cfg.keypoint_noise * size)[:, None, None]
     drop = torch.rand(B, 17, generator=g) < cfg.keypoint_drop
     kp[..., 2] = torch.where(known & ~drop, kp[..., 2], torch.zeros_like(kp[..., 2]))
-    target = crop_labels(lab, boxes, S)
-    sil = torch.where((target >= 1) & (target <= NUM_PARTS), SILHOUETTE, target).to(torch.uint8)
+    sil, y = _crop_targets(lab, boxes, S)
     radius = torch.randint(-cfg.silhouette_noise, cfg.silhouette_noise + 1, (B,), generator=g)
     x = encode_input(rgb, _silhouette_noise(sil, radius), kp, boxes, cfg.net, cropped=True)
     c = x[:, -3:]
@@ -178,8 +189,6 @@ def augment(data: PartData, idx: Tensor, cfg: PartsTrainConfig, g: torch.Generat
     a = 1 + 0.3 * (2 * torch.rand(B, 1, 1, 1, generator=g) - 1)
     b = 0.2 * (2 * torch.rand(B, 1, 1, 1, generator=g) - 1)
     x = torch.cat([x[:, :-3], (c * a + b).clamp(-1, 1)], 1)
-    y = target.long() - 1
-    y = torch.where((y >= 0) & (y < NUM_PARTS), y, torch.full_like(y, -1))
     return x, y
 
 
@@ -188,31 +197,24 @@ def _validate(net: PartsNet, data: PartData, cfg: PartsTrainConfig) -> float:
     """Mean part IoU on the validation items, unaugmented (the true box, keypoints and silhouette)."""
     net.eval()
     S = cfg.net.crop_size
-    inter = torch.zeros(NUM_PARTS)
-    union = torch.zeros(NUM_PARTS)
+    conf = torch.zeros(NUM_PARTS + 1, NUM_PARTS + 1, dtype=torch.int64)
     for s in range(0, len(data), 64):
         idx = torch.arange(s, min(s + 64, len(data)))
         boxes = data.box.expand(idx.numel(), 3)
-        target = crop_labels(data.labels[idx], boxes, S)
-        sil = torch.where((target >= 1) & (target <= NUM_PARTS), SILHOUETTE, target).to(torch.uint8)
+        sil, y = _crop_targets(data.labels[idx], boxes, S)
         pred = net(encode_input(data.rgb[idx], sil, data.keypoints[idx], boxes, cfg.net, cropped=True)).argmax(1)
-        y = target.long() - 1
-        body = (y >= 0) & (y < NUM_PARTS)
-        for k in range(NUM_PARTS):
-            a, b = (pred == k) & body, (y == k) & body
-            inter[k] += (a & b).sum()
-            union[k] += (a | b).sum()
+        body = y >= 0  # labels 1..6 on the body's pixels, 0 elsewhere in both maps
+        conf += confusion_matrix(torch.where(body, pred + 1, 0), y + 1).sum(0)
     net.train()
-    return float((inter / union.clamp_min(1)).mean())
+    return float(ious_from_confusion(conf)[1:].nan_to_num(0.0).mean())  # a part absent from both counts 0
 
 
 def export(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> Path:
     """Write the inference checkpoint of a training checkpoint (no optimizer state); ``load`` reads it."""
-    ckpt = torch.load(src, map_location="cpu", weights_only=True)
+    ckpt = read_checkpoint(src, "part segmenter")
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{src}: format: not a part segmenter checkpoint")
-    _save({k: v for k, v in ckpt.items() if k != "optimizer"}, Path(dst))
-    return Path(dst)
+    return export_weights(ckpt, dst)
 
 
 def _lr_at(step: int, cfg: PartsTrainConfig) -> float:
@@ -220,13 +222,6 @@ def _lr_at(step: int, cfg: PartsTrainConfig) -> float:
         return cfg.lr * (step + 1) / cfg.warmup
     t = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
-
-
-def _save(obj: dict[str, Any], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def _settings(cfg: PartsTrainConfig) -> dict[str, Any]:
@@ -267,7 +262,7 @@ def train_parts(cfg: PartsTrainConfig, progress: bool = True, stop_at: int | Non
 
     def save() -> None:
         extra = {"settings": settings, "step": step, "history": history, "items": len(data), "optimizer": opt.state_dict()}
-        _save(checkpoint(net, **extra), out)
+        save_checkpoint(checkpoint(net, **extra), out)
 
     net.train()
     bar = tqdm(total=cfg.steps, initial=step, disable=not progress, desc="train parts", unit="step")

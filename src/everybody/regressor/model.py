@@ -36,6 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from everybody.body import load_for_id
+from everybody.checkpoints import load_state, read_checkpoint
 from everybody.regressor.output import RegressorOutput
 from everybody.regressor.proxy import NUM_HEATMAPS, NUM_MASK_CHANNELS, PROXY_CHANNELS, RGB_CHANNELS
 from everybody.rotations import axis_angle_to_rot6d, rot6d_to_rotmat, rotmat_to_axis_angle
@@ -348,21 +349,13 @@ def load(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> Re
     path = Path(path)
     if str(path) in SHIPPED and not path.exists():
         path = default_checkpoint_path(str(path))
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: regressor checkpoint not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # corrupted / not a torch file
-        raise ValueError(f"{path}: not a readable regressor checkpoint ({type(e).__name__}: {e})") from None
+    ckpt = read_checkpoint(path, "regressor")
     for key in ("config", "model"):
         if not isinstance(ckpt, dict) or key not in ckpt:
             raise ValueError(f"{path}: {key}: missing (not a checkpoint written by everybody.regressor.train)")
     cfg = RegressorConfig.from_dict(dict(ckpt["config"]), str(path))
     reg = Regressor(cfg, mean_root=torch.zeros(3), mean_shape=torch.zeros(cfg.num_shape))
-    try:
-        reg.load_state_dict(ckpt["model"])
-    except RuntimeError as e:
-        raise ValueError(f"{path}: model: state dict does not match its config ({str(e).splitlines()[0]})") from None
+    load_state(reg, ckpt["model"], path)
     return reg.to(device).eval()
 
 

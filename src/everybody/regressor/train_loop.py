@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from everybody import metrics
 from everybody.body import load as load_body
+from everybody.checkpoints import export_weights, save_checkpoint
 from everybody.regressor.model import (
     CHECKPOINT_FORMAT,
     Regressor,
@@ -41,20 +42,9 @@ from everybody.regressor.train_losses import compute_losses
 __all__ = ["train", "export_checkpoint", "evaluate_regressor"]
 
 
-def _atomic_save(obj: dict[str, Any], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def export_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str], extra: dict[str, Any] | None = None) -> Path:
     """Write a small inference checkpoint (no optimizer state) readable by ``regressor.load``."""
-    ckpt = torch.load(src, map_location="cpu", weights_only=True)
-    small = {k: v for k, v in ckpt.items() if k != "optimizer"}
-    small.update(extra or {})
-    _atomic_save(small, Path(dst))
-    return Path(dst)
+    return export_weights(torch.load(src, map_location="cpu", weights_only=True), dst, extra)
 
 
 def _lr_at(step: int, total: int, cfg: TrainConfig, time_frac: float = 0.0) -> float:
@@ -108,7 +98,7 @@ def train(cfg: TrainConfig) -> Path:
     prev_wall = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else 0.0
 
     def save(epoch: int) -> None:
-        _atomic_save(
+        save_checkpoint(
             {
                 "format": CHECKPOINT_FORMAT,
                 "config": config_dict(rcfg),
