@@ -58,6 +58,37 @@ def test_segment_labels_only_the_silhouette():
         pn.segment_people(net, rgb, [(mask[:10], kp, np.zeros(4))])
 
 
+def test_mirror_channel_maps_match_a_mirrored_person():
+    """The mirrored crop's input equals the input of the mirrored person (image and labels mirrored,
+    left and right exchanged), and a network that echoes the part channels gets the same parts
+    from both passes, so the average keeps them."""
+    from everybody.body.keypoints import COCO17_FLIP
+    from everybody.body.parts import FLIP_LABELS
+    from everybody.regressor.proxy import encode_proxy
+
+    rng = np.random.default_rng(1)
+    H = W = 64
+    rgb = torch.from_numpy(rng.integers(0, 255, (1, H, W, 3), dtype=np.uint8))
+    lab = torch.from_numpy(rng.integers(0, 7, (1, H, W), dtype=np.uint8))
+    kp = torch.from_numpy(np.c_[rng.uniform(8, 56, (17, 2)), np.full(17, 2.0)].astype(np.float32))[None]
+    box = torch.tensor([[32.0, 32.0, 64.0]])
+    x = encode_proxy(kp, lab, box, 64, 2.0, images=rgb)  # 1:1, so nearest sampling mirrors exactly
+    kpm = kp[:, list(COCO17_FLIP)].clone()
+    kpm[..., 0] = W - kpm[..., 0]
+    swap = torch.tensor(FLIP_LABELS, dtype=torch.uint8)
+    xm = encode_proxy(kpm, swap[lab.flip(-1).long()], box, 64, 2.0, images=rgb.flip(2))
+    assert torch.allclose(x.flip(-1)[:, pn._MIRROR_INPUT], xm, atol=1e-5)
+
+    class Echo(torch.nn.Module):  # logits = 10 x the one-hot of the input's part channels
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return 10 * x[:, 18:24]
+
+    out = pn.mirrored_logits(Echo(), x)
+    body = lab[0] > 0
+    assert torch.equal(out[0].argmax(0)[body], lab[0][body].long() - 1)
+    assert bool((out[0].max(0).values[body] > -1e-3).all())  # both passes agree on every part
+
+
 def test_checkpoint_round_trip_and_bad_files(tmp_path):
     net = pn.PartsNet(SMALL).eval()
     path = tmp_path / "p.pt"

@@ -28,12 +28,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from everybody.body.parts import NUM_PARTS, SILHOUETTE
+from everybody.body.keypoints import COCO17_FLIP
+from everybody.body.parts import FLIP_LABELS, NUM_PARTS, SILHOUETTE
 from everybody.checkpoints import load_state, read_checkpoint
 from everybody.parts_net import DEFAULT_WEIGHTS
 from everybody.regressor.proxy import PROXY_CHANNELS, RGB_CHANNELS, crop_boxes, crop_labels, encode_proxy
 
-__all__ = ["PartsNetConfig", "PartsNet", "encode_input", "segment", "segment_people", "agreement", "load",
+__all__ = ["PartsNetConfig", "PartsNet", "encode_input", "segment", "segment_people", "mirrored_logits", "agreement", "load",
            "load_default", "CHECKPOINT_FORMAT", "MIN_AGREEMENT"]  # fmt: skip
 
 CHECKPOINT_FORMAT = "everybody-parts-net/1"
@@ -128,6 +129,25 @@ def encode_input(images: Tensor, silhouettes: Tensor, keypoints: Tensor, boxes: 
     return encode_proxy(keypoints, sil, boxes, cfg.crop_size, cfg.sigma, images=images, labels_cropped=True)
 
 
+# Input channels of the mirrored crop: keypoint heatmaps and mask channels with left and right exchanged.
+_MIRROR_INPUT = (list(COCO17_FLIP) + [PROXY_CHANNELS - NUM_PARTS - 1] + [PROXY_CHANNELS - NUM_PARTS - 1 + j for j in FLIP_LABELS[1:]]
+                 + list(range(PROXY_CHANNELS, PROXY_CHANNELS + RGB_CHANNELS)))  # fmt: skip
+_MIRROR_OUTPUT = [j - 1 for j in FLIP_LABELS[1:]]  # logit channel k <-> the mirrored part's
+
+
+def mirrored_logits(net: PartsNet, x: Tensor) -> Tensor:
+    """(B, 6, S, S) part log-probabilities averaged over the crop and its mirror image.
+
+    The mirror image (columns reversed, keypoints and parts with left and right exchanged) is
+    labelled in the same batch and mapped back; averaging the two log-softmaxes cancels the
+    network's left/right asymmetries (test-time augmentation; the training mirrors half its crops).
+    """
+    xm = x.flip(-1)[:, _MIRROR_INPUT]
+    lp = F.log_softmax(net(torch.cat([x, xm])), 1)
+    B = x.shape[0]
+    return 0.5 * (lp[:B] + lp[B:].flip(-1)[:, _MIRROR_OUTPUT])
+
+
 def _to_image(logits: Tensor, box: Tensor, mask: np.ndarray) -> np.ndarray:
     """(6, S, S) crop logits of one person -> (H, W) uint8 label map on ``mask``'s pixels."""
     H, W = mask.shape
@@ -148,12 +168,13 @@ def _to_image(logits: Tensor, box: Tensor, mask: np.ndarray) -> np.ndarray:
 
 
 @torch.no_grad()
-def segment_people(net: PartsNet, rgb: np.ndarray, people: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]
-                   ) -> list[np.ndarray]:  # fmt: skip
+def segment_people(net: PartsNet, rgb: np.ndarray, people: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                   mirror: bool = True) -> list[np.ndarray]:  # fmt: skip
     """Part label maps of the people of one image, in one batch.
 
     rgb (H, W, 3) uint8; people: (mask (H, W) bool, keypoints (17, 3) image px, bbox (4,) x, y, w, h)
     per person. Returns one (H, W) uint8 map per person: 1..6 on the mask's pixels, 0 elsewhere.
+    mirror: average with the mirrored crop (``mirrored_logits``; twice the network's time).
     """
     if not people:
         return []
@@ -170,13 +191,15 @@ def segment_people(net: PartsNet, rgb: np.ndarray, people: Sequence[tuple[np.nda
     kp = torch.as_tensor(np.stack([p[1] for p in people]), dtype=torch.float32)
     img = torch.from_numpy(rgb if rgb.flags.writeable and rgb.flags.c_contiguous else rgb.copy())[None].expand(B, H, W, 3)
     masks = np.stack([p[0] for p in people]).astype(bool)
-    logits = net(encode_input(img, torch.from_numpy(masks), kp, boxes, cfg))
+    x = encode_input(img, torch.from_numpy(masks), kp, boxes, cfg)
+    logits = mirrored_logits(net, x) if mirror else net(x)
     return [_to_image(logits[k], boxes[k], masks[k]) for k in range(B)]
 
 
-def segment(net: PartsNet, rgb: np.ndarray, mask: np.ndarray, keypoints: np.ndarray, bbox: np.ndarray) -> np.ndarray:
+def segment(net: PartsNet, rgb: np.ndarray, mask: np.ndarray, keypoints: np.ndarray, bbox: np.ndarray,
+            mirror: bool = True) -> np.ndarray:  # fmt: skip
     """One person's (H, W) uint8 part label map (``segment_people`` for one person)."""
-    return segment_people(net, rgb, [(mask, keypoints, bbox)])[0]
+    return segment_people(net, rgb, [(mask, keypoints, bbox)], mirror)[0]
 
 
 MIN_AGREEMENT = 0.45  # photos: the least mean part IoU with the keypoint rule's map for the segmenter's to be used
