@@ -63,20 +63,27 @@ def _run(pix, depth, faces, parts, size, backend, dtype=torch.float32, weight=No
 
 def _compare(pix, depth, faces, parts, size, with_f64=True, mask_tol=1e-5, grad_rel=1e-5, **cfg):
     """Kernel vs the float32 reference: masks within ``mask_tol``, gradients within
-    ``grad_rel`` in norm; and vs the float64 reference: masks and gradients, element by
-    element and in norm, no further from it than the float32 reference is (x 1.5, plus 1e-6
-    of the largest gradient). Returns the kernel's (masks, d/dpix, d/ddepth)."""
+    ``grad_rel`` in norm, or (with ``with_f64``) within twice the reference's own distance from
+    the float64 evaluation where that is larger (the float32 noise floor, which depends on the
+    CPU's vector maths: about 1e-5 for depth gradients on an AVX2 machine); and vs the float64
+    reference: masks and gradients, element by element and in norm, no further from it than the
+    float32 reference is (x 1.5, plus 1e-6 of the largest gradient). Returns the kernel's
+    (masks, d/dpix, d/ddepth)."""
     ker = _run(pix, depth, faces, parts, size, KERNEL, **cfg)
     ref = _run(pix, depth, faces, parts, size, TORCH, **cfg)
+    r64 = _run(pix, depth, faces, parts, size, TORCH, dtype=torch.float64, **cfg) if with_f64 else None
     for k in ker:
         assert torch.isfinite(k).all()
     if mask_tol is not None:
         assert float((ker[0] - ref[0]).abs().max()) <= mask_tol, "masks"
     if grad_rel is not None:
-        for name, k, r in (("pix", ker[1], ref[1]), ("depth", ker[2], ref[2])):
-            assert float((k - r).norm()) <= grad_rel * float(r.norm()), (name, float((k - r).norm() / r.norm()))
-    if with_f64:
-        r64 = _run(pix, depth, faces, parts, size, TORCH, dtype=torch.float64, **cfg)
+        for i, name in ((1, "pix"), (2, "depth")):
+            k, r = ker[i], ref[i]
+            tol = grad_rel * float(r.norm())
+            if r64 is not None:
+                tol = max(tol, 2.0 * float((r - r64[i]).norm()))
+            assert float((k - r).norm()) <= tol, (name, float((k - r).norm() / r.norm()))
+    if r64 is not None:
         floor = 1e-6 * max(float(r64[1].abs().max()), float(r64[2].abs().max()))
         for name, k, r, e in zip(("masks", "pix", "depth"), ker, ref, r64, strict=True):
             for kind in ("max", "norm"):

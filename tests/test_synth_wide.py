@@ -68,8 +68,13 @@ STANDARD_FINGERPRINTS: dict[tuple[str, int], tuple[str, list[list]]] = {
         ],
     ),
 }  # fmt: skip
-# PoseSampler(model).from_uniforms(torch.rand(16, 160, generator=manual_seed(0))): pose bytes, families
-STANDARD_POSE_HASH = "a2ec86576cff4403e9c6601be5a31f80dc535db4fcef2c3f61a9e8207f242edd"
+# PoseSampler(model).from_uniforms(torch.rand(16, 160, generator=manual_seed(0))): per pose, the sum of
+# |axis-angle| and a fixed random projection (rad), and the families. Not a hash of the bytes: float32
+# rounding differs between CPUs (AVX2 vs AVX-512) by ~1e-6, far below what a changed sampler moves.
+STANDARD_POSE_ABS = [7.2832, 8.0416, 10.6846, 7.6591, 7.6331, 12.1059, 8.7024, 8.1949, 7.1964, 6.7406, 7.9227,
+                     7.0805, 7.5771, 8.5552, 7.4894, 11.3249]  # fmt: skip
+STANDARD_POSE_PROJ = [1.8727, 1.3113, 1.996, 1.4889, 1.0117, 1.8204, -0.5159, -0.5154, 2.2167, 0.5305, 1.689,
+                      0.5659, 1.3328, 1.5628, 0.2128, -0.1773]  # fmt: skip
 STANDARD_POSE_FAMILIES = [1, 1, 1, 0, 0, 3, 0, 1, 0, 0, 0, 0, 1, 1, 1, 4]
 SIZE = 64
 
@@ -138,7 +143,10 @@ def test_standard_pose_sampler_is_unchanged(model):
         pose, fam = PoseSampler(model).from_uniforms(u)
     finally:
         torch.set_num_threads(prev)
-    assert hashlib.sha256(pose.double().numpy().tobytes()).hexdigest() == STANDARD_POSE_HASH
+    w = torch.rand(pose[0].numel(), generator=torch.Generator().manual_seed(1)).reshape(pose.shape[1:])
+    p = pose.double()
+    np.testing.assert_allclose(p.abs().flatten(1).sum(1).numpy(), STANDARD_POSE_ABS, atol=1e-3)
+    np.testing.assert_allclose((p * w.double()).flatten(1).sum(1).numpy(), STANDARD_POSE_PROJ, atol=1e-3)
     assert fam.tolist() == STANDARD_POSE_FAMILIES
 
 
