@@ -115,7 +115,7 @@ def png_bytes(image: np.ndarray) -> bytes:
     else:
         raise ValueError(f"png: expected (H, W) or (H, W, 3) uint8, got shape {arr.shape}")
     buf = io.BytesIO()
-    img.save(buf, format="PNG", compress_level=6)
+    img.save(buf, format="PNG", compress_level=3)  # 2x faster to encode than 6, files about 10 % larger
     return buf.getvalue()
 
 
