@@ -32,7 +32,14 @@ from everybody.body.keypoints import COCO17_FLIP
 from everybody.body.parts import FLIP_LABELS, NUM_PARTS, SILHOUETTE
 from everybody.checkpoints import load_state, read_checkpoint
 from everybody.parts_net import DEFAULT_WEIGHTS
-from everybody.regressor.proxy import PROXY_CHANNELS, RGB_CHANNELS, crop_boxes, crop_labels, encode_proxy
+from everybody.regressor.proxy import (
+    NUM_HEATMAPS,
+    PROXY_CHANNELS,
+    RGB_CHANNELS,
+    crop_boxes,
+    crop_labels,
+    encode_proxy,
+)
 
 __all__ = ["PartsNetConfig", "PartsNet", "encode_input", "segment", "segment_people", "mirrored_logits", "agreement", "load",
            "load_default", "CHECKPOINT_FORMAT", "MIN_AGREEMENT"]  # fmt: skip
@@ -129,8 +136,9 @@ def encode_input(images: Tensor, silhouettes: Tensor, keypoints: Tensor, boxes: 
     return encode_proxy(keypoints, sil, boxes, cfg.crop_size, cfg.sigma, images=images, labels_cropped=True)
 
 
-# Input channels of the mirrored crop: keypoint heatmaps and mask channels with left and right exchanged.
-_MIRROR_INPUT = (list(COCO17_FLIP) + [PROXY_CHANNELS - NUM_PARTS - 1] + [PROXY_CHANNELS - NUM_PARTS - 1 + j for j in FLIP_LABELS[1:]]
+# Input channels of the mirrored crop: keypoint heatmaps and mask channels (background, then parts
+# 1..6, indexed by label) with left and right exchanged; RGB unchanged.
+_MIRROR_INPUT = (list(COCO17_FLIP) + [NUM_HEATMAPS + label for label in FLIP_LABELS]
                  + list(range(PROXY_CHANNELS, PROXY_CHANNELS + RGB_CHANNELS)))  # fmt: skip
 _MIRROR_OUTPUT = [j - 1 for j in FLIP_LABELS[1:]]  # logit channel k <-> the mirrored part's
 
