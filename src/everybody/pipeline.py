@@ -9,13 +9,20 @@
     OUT/measurements.json, OUT/measurements.csv, OUT/report.html
 
 Every stage resumes: photos already detected and people already fitted are skipped.
-While the detector runs, a background thread loads what the fit and the outputs need (the
-regressor, both Anny meshes, the warp kernels): on a 2-core CPU the two overlap.
+While the detector runs, this process loads what the fit and the outputs need (the regressor,
+both Anny meshes, the warp kernels, the mesh and geometry libraries). On Linux the detector runs
+in a forked child process with one torch thread (as PyTorch's DataLoader workers do), so the
+two overlap on two cores; a thread could not, as both are mostly Python under one interpreter
+lock. Elsewhere (or with ``FORK_DETECTION = False``) the detector runs in a thread beside them.
+The child reports its result as JSON through a pipe; its errors are raised here.
 """
 
 from __future__ import annotations
 
+import builtins
+import json
 import os
+import sys
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -27,6 +34,7 @@ import torch
 from everybody import regressor as reg
 from everybody.body.anny import load_anny
 from everybody.data import Dataset
+from everybody.detect import MissingExtra
 from everybody.fit.config import FitConfig
 from everybody.fit.run import fit_dataset
 from everybody.photos import PhotoConfig, detect_photos
@@ -38,6 +46,7 @@ from everybody.viz.table import format_measurements_table
 __all__ = ["fit_photos", "DATASET_SUBDIR"]
 
 DATASET_SUBDIR = "dataset"
+FORK_DETECTION = sys.platform.startswith("linux") and hasattr(os, "fork")  # see the module docstring
 
 
 def fit_photos(
@@ -64,10 +73,15 @@ def fit_photos(
     data_dir = out / DATASET_SUBDIR
     cfg = fit_config or FitConfig()
     t0 = time.perf_counter()
-    with ThreadPoolExecutor(1, thread_name_prefix="prefetch") as pool:
-        loaded = pool.submit(_prefetch, cfg, device, regressor)
-        stats = detect_photos(inputs, data_dir, photo_config, progress=progress)
-        regressor = loaded.result()
+    child = _ForkedDetection(inputs, data_dir, photo_config, progress) if FORK_DETECTION else None
+    if child is not None:
+        regressor = _prefetch(cfg, device, regressor)
+        stats = child.result()
+    else:
+        with ThreadPoolExecutor(1, thread_name_prefix="prefetch") as pool:
+            loaded = pool.submit(_prefetch, cfg, device, regressor)
+            stats = detect_photos(inputs, data_dir, photo_config, progress=progress)
+            regressor = loaded.result()
     t1 = time.perf_counter()
     if len(Dataset(data_dir)) == 0:
         summary: dict[str, Any] = {"method": cfg.method, "items": []}
@@ -83,10 +97,64 @@ def fit_photos(
             "report": str(report), "seconds": {k: round(v, 3) for k, v in seconds.items()}}  # fmt: skip
 
 
+class _ForkedDetection:
+    """``detect_photos`` in a forked child process; ``result()`` waits for it and returns its
+    statistics, or raises the child's error as the nearest class that exists in this process
+    (``MissingExtra``, or a built-in one: a ``DataError`` comes back as a ``ValueError``, with its
+    one-line message)."""
+
+    def __init__(self, inputs: Sequence[str | os.PathLike[str]], data_dir: Path, config: PhotoConfig | None,
+                 progress: bool) -> None:  # fmt: skip
+        sys.stdout.flush()
+        sys.stderr.flush()  # else the child would write the parent's buffered output again
+        self._read, write = os.pipe()
+        self.pid = os.fork()
+        if self.pid == 0:  # the child: detect, report, leave without the parent's exit handlers
+            os.close(self._read)
+            code = 0
+            try:
+                torch.set_num_threads(1)
+                msg: dict[str, Any] = {"stats": detect_photos(inputs, data_dir, config, progress=progress)}
+            except BaseException as e:  # reported to the parent, which raises it
+                msg, code = {"error": [c.__name__ for c in type(e).__mro__], "message": str(e)}, 1
+            try:
+                with os.fdopen(write, "w", encoding="utf-8") as f:
+                    f.write(json.dumps(msg, default=str))
+                sys.stdout.flush()
+                sys.stderr.flush()
+            finally:
+                os._exit(code)
+        os.close(write)
+
+    def result(self) -> dict[str, Any]:
+        with os.fdopen(self._read, "r", encoding="utf-8") as f:
+            text = f.read()
+        _, status = os.waitpid(self.pid, 0)
+        try:
+            msg = json.loads(text)
+        except ValueError:
+            raise RuntimeError(f"detection: the detector process ended without a result (wait status {status})") from None
+        if "stats" in msg:
+            return msg["stats"]
+        names, message = msg.get("error") or ["Exception"], msg.get("message", "")
+        if "KeyboardInterrupt" in names:
+            raise KeyboardInterrupt
+        for name in names:  # the nearest class of the child's error that exists here: ours or a built-in one
+            cls = MissingExtra if name == "MissingExtra" else getattr(builtins, name, None)
+            if isinstance(cls, type) and issubclass(cls, Exception) and cls is not Exception:
+                raise cls(message)
+        raise RuntimeError(f"detection: {names[0]}: {message}")
+
+
 def _prefetch(cfg: FitConfig, device: str, regressor: torch.nn.Module | None) -> torch.nn.Module | None:
     """Load the warp kernels and, for the default Anny setting, the shipped regressor (unless one
     is given or ``cfg.checkpoint`` names another) and the fit's and outputs' Anny meshes into this
-    process's caches; returns the regressor to fit with (None: ``fit_dataset`` loads it from ``cfg``)."""
+    process's caches, and import what the outputs use (trimesh, scipy's hulls and graphs: about
+    0.6 s); returns the regressor to fit with (None: ``fit_dataset`` loads it from ``cfg``)."""
+    import scipy.sparse.csgraph  # noqa: F401  - measure: the cuts' loops
+    import scipy.spatial  # noqa: F401  - measure: convex hulls
+    import trimesh  # noqa: F401  - viz.mesh_io: the mesh files
+
     soft.kernel_unavailable(torch.device(device))
     hard.kernel_unavailable(torch.device(device))
     if cfg.body_model != "anny":

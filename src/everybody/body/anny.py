@@ -45,6 +45,7 @@ import numpy as np
 import roma
 import torch
 
+from everybody.body.anny_lean import LeanAnny, supports
 from everybody.body.base import BodyModel, BodyOutput, check_inputs
 from everybody.body.parts import NUM_PARTS, bone_to_part
 from everybody.body.surface import fit_normal_offsets, inflate
@@ -163,6 +164,9 @@ class AnnyBody(BodyModel):
         nv = raw.template_vertices.shape[0]
         offsets = fitted_surface_offsets(topology, self.local_changes, num_vertices=nv) if "collapse" in topology else None
         self.register_buffer("surface_offsets", offsets)
+        # the fit's hot path (``body.anny_lean``); False: Anny's own forward, the reference
+        self.lean = LeanAnny(raw) if supports(raw) else None
+        self.lean_forward = self.lean is not None
 
     # -- construction helpers -------------------------------------------------------------
     def _coco_weights(self, raw: torch.nn.Module) -> torch.Tensor:
@@ -231,10 +235,19 @@ class AnnyBody(BodyModel):
         check_inputs(self, pose, shape, transl)
         pheno, local = self._split_shape(shape)
         raw = self.raw
+        lean = self.lean if self.lean_forward else None
+        if lean is not None:
+            rot = roma.rotvec_to_rotmat(pose)
+            eye = torch.eye(3, dtype=rot.dtype, device=rot.device).expand(pose.shape[0], self.num_bones, 3, 3)
+            rest_verts, heads, R = lean.rest(lean.coefficients(pheno))
+            transforms = lean.transforms(eye.index_copy(1, self.joint_index, rot), R, heads)
         with _LOCK:  # the shared module's skinning function is chosen per call
             dense = pose.shape[0] <= DENSE_SKINNING_MAX_BATCH and torch.is_grad_enabled()
             raw._skinning_method = raw._skin_dense if dense else raw._skin_kernel
-            out = raw(self.bone_transforms(pose), phenotype_kwargs=pheno, local_changes_kwargs=local)
+            if lean is not None:
+                out = {"vertices": raw.get_skinned_vertices(rest_verts, transforms), "rest_vertices": rest_verts}
+            else:
+                out = raw(self.bone_transforms(pose), phenotype_kwargs=pheno, local_changes_kwargs=local)
         verts = out["vertices"]
         if transl is not None:
             verts = verts + transl[:, None, :]

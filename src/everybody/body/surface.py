@@ -13,21 +13,79 @@ seen from outside (outward normals).
 
 from __future__ import annotations
 
+import warnings
+import weakref
+
 import torch
+
+
+class _SparseRows(torch.autograd.Function):
+    """y = A x along the vertex axis: x (B, n, C) -> (B, m, C), with A (m, n) and its transpose
+    At as sparse CSR matrices. One sparse product each way: on a CPU, ``index_add`` over a few
+    thousand faces costs about ten times as much (it was the slowest step of ``inflate``)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, A: torch.Tensor, At: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        ctx.At = At
+        B, n, C = x.shape
+        return (A @ x.transpose(0, 1).reshape(n, B * C)).view(-1, B, C).transpose(0, 1)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):  # type: ignore[override]
+        B, m, C = g.shape
+        gx = (ctx.At @ g.transpose(0, 1).reshape(m, B * C)).view(-1, B, C).transpose(0, 1)
+        return gx, None, None
+
+
+_OPERATORS: dict[tuple, tuple] = {}
+
+
+def _csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape: tuple[int, int]) -> tuple:
+    """(A, A^T) as CSR matrices from COO entries (duplicates summed)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
+        A = torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, shape).coalesce()
+        return A.to_sparse_csr(), A.t().coalesce().to_sparse_csr()
+
+
+def _operators(faces: torch.Tensor, num_vertices: int, like: torch.Tensor) -> tuple:
+    """Sparse (edge_1, edge_2, incidence) operators of a face list, cached per faces tensor:
+    E_k (F, V) x = x[faces[:, k]] - x[faces[:, 0]], incidence (V, F) sums face values onto their
+    vertices; each with its transpose."""
+    key = (id(faces), faces._version, num_vertices, like.dtype, str(like.device))
+    hit = _OPERATORS.get(key)
+    if hit is not None and hit[0]() is faces:
+        return hit[1]
+    f = faces.to(device=like.device, dtype=torch.long)
+    F = f.shape[0]
+    ar = torch.arange(F, device=like.device)
+    one = torch.ones(F, dtype=like.dtype, device=like.device)
+    shape = (F, num_vertices)
+    e1 = _csr(torch.cat([ar, ar]), torch.cat([f[:, 1], f[:, 0]]), torch.cat([one, -one]), shape)
+    e2 = _csr(torch.cat([ar, ar]), torch.cat([f[:, 2], f[:, 0]]), torch.cat([one, -one]), shape)
+    inc = _csr(f.T.reshape(-1), ar.repeat(3), one.repeat(3), (num_vertices, F))
+    ops = (e1, e2, inc)
+    _OPERATORS[key] = (weakref.ref(faces, lambda _, k=key: _OPERATORS.pop(k, None)), ops)
+    return ops
+
+
+def _apply_rows(op: tuple, x: torch.Tensor) -> torch.Tensor:
+    """(A, A^T) applied to (..., n, C) along the vertex axis (any leading batch shape)."""
+    lead = x.shape[:-2]
+    y = _SparseRows.apply(x.reshape(-1, *x.shape[-2:]), *op)
+    return y.reshape(*lead, *y.shape[-2:])
 
 
 def face_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """(..., F, 3) face normals scaled by twice the face area (outward for CCW faces)."""
-    a, b, c = (vertices[..., faces[:, k], :] for k in range(3))
-    return torch.linalg.cross(b - a, c - a)
+    e1, e2, _ = _operators(faces, vertices.shape[-2], vertices)
+    return torch.linalg.cross(_apply_rows(e1, vertices), _apply_rows(e2, vertices))
 
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """(..., V, 3) unit vertex normals: the area-weighted mean of the adjacent faces' normals."""
-    fn = face_normals(vertices, faces)
-    acc = torch.zeros_like(vertices)
-    for k in range(3):
-        acc = acc.index_add(-2, faces[:, k], fn)
+    _, _, inc = _operators(faces, vertices.shape[-2], vertices)
+    acc = _apply_rows(inc, face_normals(vertices, faces))
     return acc / acc.norm(dim=-1, keepdim=True).clamp_min(eps)
 
 

@@ -43,6 +43,7 @@ import json
 import math
 import os
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -264,16 +265,19 @@ def _one_person(
     height: float | None,
     pictures: bool,
 ) -> None:
-    """Fill ``row`` for one fitted person and write its files (see ``write_person_outputs``)."""
-    stem = row["stem"]
+    """Fill ``row`` for one fitted person and write its files (see ``write_person_outputs``).
+
+    The measurements (``measure_body``: about 140 cuts of the rest mesh) run in a second thread
+    while the fit checks and the pictures are made: on two cores the two overlap."""
     rest_frame(fit["body_model"])  # unknown model families fail here, before any file is written
     verts = torch.from_numpy(fit["vertices"]).float()
-    joints = torch.from_numpy(fit["joints3d"]).float()
-    K = torch.from_numpy(fit["K"]).float()
     if verts.shape[0] != pb.vertex_parts.shape[0]:
-        raise ValueError(f"{stem}: {verts.shape[0]} vertices but the topology has {pb.vertex_parts.shape[0]}")
-    m = measure_body(fit["rest_vertices"], pb.faces, pb.vertex_parts, fit.get("anthropometry"),
-                     body_model=fit["body_model"])  # fmt: skip
+        raise ValueError(f"{row['stem']}: {verts.shape[0]} vertices but the topology has {pb.vertex_parts.shape[0]}")
+    with ThreadPoolExecutor(1, thread_name_prefix="measure") as pool:
+        measured = pool.submit(measure_body, fit["rest_vertices"], pb.faces, pb.vertex_parts, fit.get("anthropometry"),
+                               body_model=fit["body_model"])  # fmt: skip
+        checks = _checks_and_pictures(row, fit, verts, pb, ds, raw, out, pictures)
+        m = measured.result()
     g = m.pop("girths")
     s = scale_factor(m["height_m"], height)
     m = scale_measurements(m, s)
@@ -282,16 +286,31 @@ def _one_person(
     row["scale"] = PRIOR_SCALE if height is None else f"--height {float(height):.2f} m"
     row["girth_levels_m"] = {k: round(v * s, 4) for k, v in (("chest", g.chest_level_m), ("hip", g.hip_level_m),
                                                             ("waist", g.waist_level_m))}  # fmt: skip
-    warnings: list[str] = [f"measurement: {n}" for n in g.notes]
-    mesh_path = out / "meshes" / f"{stem}.{fmt}"
+    row["warnings"] = [f"measurement: {n}" for n in g.notes] + checks
+    mesh_path = out / "meshes" / f"{row['stem']}.{fmt}"
     export_mesh(mesh_path, to_viewer_frame(verts * s), pb.faces, pb.face_parts)
     row["mesh"] = _rel(mesh_path, out)
 
+
+def _checks_and_pictures(
+    row: dict[str, Any],
+    fit: Mapping[str, Any],
+    verts: torch.Tensor,
+    pb: PersonBody,
+    ds: Any,
+    raw: dict[str, Any] | None,
+    out: Path,
+    pictures: bool,
+) -> list[str]:
+    """The fit checks (``fit_quality``) and, with ``pictures``, the four pictures of one person;
+    fills ``row``'s image, check and picture fields and returns the checks' warnings."""
+    stem = row["stem"]
     try:
         i = ds.index(stem)
     except KeyError:
-        row["warnings"] = [*warnings, "not in the dataset: no pictures and no fit checks"]
-        return
+        return ["not in the dataset: no pictures and no fit checks"]
+    joints = torch.from_numpy(fit["joints3d"]).float()
+    K = torch.from_numpy(fit["K"]).float()
     it = ds.item(i)
     im_extra, ann_extra = _extras(ds, i, raw)
     src = im_extra.get("source")
@@ -307,15 +326,14 @@ def _one_person(
     row["keypoint_error_px"] = q["keypoint_error_px"]
     row["keypoint_error_frac"] = q["keypoint_error_frac"]
     row["keypoint_score"] = float(np.mean(scores)) if scores else None
-    warnings += person_warnings(q, it.keypoints, it.bbox, (H, W), scores, is_photo=src is not None)
+    warnings = person_warnings(q, it.keypoints, it.bbox, (H, W), scores, is_photo=src is not None)
     if row.get("converged") is False:
         warnings.append("fit did not converge (2D keypoint residual, L_shape or pose prior above the recovery "
                         "thresholds, also after refitting from other starts); pose and shape are uncertain")
-    row["warnings"] = warnings
-    if not pictures:
-        return
-    image = ds.load_image(i) if it.has_image else np.full((H, W, 3), 60, np.uint8)
-    row["pictures"] = _pictures(out, stem, image, verts, joints, K, pb, it.keypoints, mask, q["labels"])
+    if pictures:
+        image = ds.load_image(i) if it.has_image else np.full((H, W, 3), 60, np.uint8)
+        row["pictures"] = _pictures(out, stem, image, verts, joints, K, pb, it.keypoints, mask, q["labels"])
+    return warnings
 
 
 def _pictures(out: Path, stem: str, image: np.ndarray, verts: torch.Tensor, joints: torch.Tensor,
