@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -30,11 +32,8 @@ def _photo(tmp_path):
     return src
 
 
-@pytest.mark.parametrize("fork", [True, False])
-def test_fit_photos_end_to_end(tmp_path, monkeypatch, fork):
-    if fork and not pipeline.FORK_DETECTION:
-        pytest.skip("no fork on this platform")
-    monkeypatch.setattr(pipeline, "FORK_DETECTION", fork)
+def test_fit_photos_end_to_end(tmp_path, monkeypatch):
+    monkeypatch.setattr(pipeline, "FORK_DETECTION", False)  # the detector in a thread (this process)
     src = _photo(tmp_path)
     out = tmp_path / "out"
     res = pipeline.fit_photos([src], out, FAST, progress=False)
@@ -49,6 +48,20 @@ def test_fit_photos_end_to_end(tmp_path, monkeypatch, fork):
     assert (kp[:, 2] > 0).sum() >= 5  # head and shoulders of the portrait
 
 
+@pytest.mark.skipif(not pipeline.FORK_DETECTION, reason="no fork on this platform")
+def test_cli_fit_photo_in_a_fresh_process(tmp_path):
+    """As a user runs it: a fresh process, where the detector runs in a forked child."""
+    src = _photo(tmp_path)
+    out = tmp_path / "cli"
+    cmd = [sys.executable, "-m", "everybody.cli", "--threads", "2", "fit", str(src / "grace.jpg"), "--out", str(out),
+           "--iters", "2", "--no-recover"]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "1 people in 1 photos" in r.stdout and "grace_p1" in r.stdout
+    assert (out / "meshes" / "grace_p1.obj").is_file() and (out / "report.html").is_file()
+    assert len(json.loads((out / "measurements.json").read_text())) == 1
+
+
 def _raises(monkeypatch, tmp_path, err: BaseException | None):
     def fake(inputs, out_dir, config=None, *, progress=True):
         if err is None:
@@ -56,6 +69,7 @@ def _raises(monkeypatch, tmp_path, err: BaseException | None):
         raise err
 
     monkeypatch.setattr(pipeline, "detect_photos", fake)
+    monkeypatch.setattr(pipeline, "_fork_is_safe", lambda: True)  # the fake needs no MediaPipe
     monkeypatch.setattr(pipeline, "_prefetch", lambda cfg, device, regressor: regressor)
     return pipeline.fit_photos([tmp_path], tmp_path / "out", FAST, progress=False)
 

@@ -13,7 +13,8 @@ While the detector runs, this process loads what the fit and the outputs need (t
 both Anny meshes, the warp kernels, the mesh and geometry libraries). On Linux the detector runs
 in a forked child process with one torch thread (as PyTorch's DataLoader workers do), so the
 two overlap on two cores; a thread could not, as both are mostly Python under one interpreter
-lock. Elsewhere (or with ``FORK_DETECTION = False``) the detector runs in a thread beside them.
+lock. Elsewhere, with ``FORK_DETECTION = False``, or where MediaPipe is already loaded in this
+process (its native state does not survive a fork), the detector runs in a thread beside them.
 The child reports its result as JSON through a pipe; its errors are raised here.
 """
 
@@ -73,7 +74,7 @@ def fit_photos(
     data_dir = out / DATASET_SUBDIR
     cfg = fit_config or FitConfig()
     t0 = time.perf_counter()
-    child = _ForkedDetection(inputs, data_dir, photo_config, progress) if FORK_DETECTION else None
+    child = _ForkedDetection(inputs, data_dir, photo_config, progress) if _fork_is_safe() else None
     if child is not None:
         regressor = _prefetch(cfg, device, regressor)
         stats = child.result()
@@ -95,6 +96,13 @@ def fit_photos(
     seconds = {"detect": t1 - t0, "fit": t2 - t1, "outputs": t3 - t2}
     return {"detect": stats, "fit": summary, "people": rows, "table": format_measurements_table(rows),
             "report": str(report), "seconds": {k: round(v, 3) for k, v in seconds.items()}}  # fmt: skip
+
+
+def _fork_is_safe() -> bool:
+    """Fork the detector only where ``FORK_DETECTION`` allows it and MediaPipe has not been loaded
+    in this process yet: its native threads and state do not survive a fork (the child aborts).
+    Once it is loaded, detecting here costs no import, and the thread path is used."""
+    return FORK_DETECTION and "mediapipe" not in sys.modules
 
 
 class _ForkedDetection:
