@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import roma
 import torch
 
 from everybody.fit import (
@@ -86,7 +87,8 @@ class _TinyRegressor(torch.nn.Module):
     def forward(self, x):
         out = self.mean + self.head(self.net(x)) * 0.1
         pose = out[:, :66].reshape(-1, 22, 3)
-        return RegressorOutput(pose=pose, shape=out[:, 66:72], cam=out[:, 72:], rotmat=pose, pose6d=pose)
+        rotmat = roma.rotvec_to_rotmat(pose)  # the output's contract: the pose's rotation matrices
+        return RegressorOutput(pose=pose, shape=out[:, 66:72], cam=out[:, 72:], rotmat=rotmat, pose6d=pose)
 
 
 def test_p_step_samples_are_independent(anny_coarse):

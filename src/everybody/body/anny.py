@@ -230,14 +230,17 @@ class AnnyBody(BodyModel):
         deltas = torch.cat([torch.cat([top, deltas[:, :, :3, 3:]], -1), deltas[:, :, 3:]], -2)
         return deltas
 
-    def forward(self, pose: torch.Tensor, shape: torch.Tensor, transl: torch.Tensor | None = None) -> BodyOutput:
-        """Posed mesh, COCO-17 joints and rest mesh; see the module docstring for frames and units."""
+    def forward(
+        self, pose: torch.Tensor, shape: torch.Tensor, transl: torch.Tensor | None = None, rotmat: torch.Tensor | None = None
+    ) -> BodyOutput:
+        """Posed mesh, COCO-17 joints and rest mesh; see the module docstring for frames and units.
+        ``rotmat``: ``pose``'s rotation matrices (B, 22, 3, 3) when known (``BodyModel.forward``)."""
         check_inputs(self, pose, shape, transl)
         pheno, local = self._split_shape(shape)
         raw = self.raw
         lean = self.lean if self.lean_forward else None
         if lean is not None:
-            rot = roma.rotvec_to_rotmat(pose)
+            rot = rotmat if rotmat is not None else roma.rotvec_to_rotmat(pose)
             eye = torch.eye(3, dtype=rot.dtype, device=rot.device).expand(pose.shape[0], self.num_bones, 3, 3)
             rest_verts, heads, R = lean.rest(lean.coefficients(pheno))
             transforms = lean.transforms(eye.index_copy(1, self.joint_index, rot), R, heads)

@@ -59,7 +59,11 @@ class BodyModel(nn.Module):
     def num_vertices(self) -> int:
         return int(self.vertex_parts.shape[0])
 
-    def forward(self, pose: torch.Tensor, shape: torch.Tensor, transl: torch.Tensor | None = None) -> BodyOutput:
+    def forward(
+        self, pose: torch.Tensor, shape: torch.Tensor, transl: torch.Tensor | None = None, rotmat: torch.Tensor | None = None
+    ) -> BodyOutput:
+        """Posed mesh and joints. ``rotmat`` (B, J, 3, 3): the rotation matrices of ``pose`` when the
+        caller has them (a regressor's output), used instead of converting ``pose`` again."""
         raise NotImplementedError
 
     def render_vertices(self, vertices: torch.Tensor) -> torch.Tensor:

@@ -234,14 +234,14 @@ class SMPLBody(BodyModel):
         return g_rot[:, self._inverse_order], g_pos[:, self._inverse_order]
 
     def forward(
-        self, pose: torch.Tensor, shape: torch.Tensor, transl: torch.Tensor | None = None
+        self, pose: torch.Tensor, shape: torch.Tensor, transl: torch.Tensor | None = None, rotmat: torch.Tensor | None = None
     ) -> BodyOutput:
         """pose (B, 24, 3) axis-angle, shape (B, 10), transl (B, 3) metres -> BodyOutput (model frame)."""
         b = check_inputs(self, pose, shape, transl)
         n = self.v_template.shape[0]
         v_shaped = self.shaped(shape)
         j_rest = self.J_regressor @ v_shaped  # (B, 24, 3)
-        rot = axis_angle_to_rotmat(pose, form="half_angle")  # (B, 24, 3, 3)
+        rot = rotmat if rotmat is not None else axis_angle_to_rotmat(pose, form="half_angle")  # (B, 24, 3, 3)
         eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
         pose_feature = (rot[:, 1:] - eye).reshape(b, NUM_POSE_BASIS)
         v_posed = v_shaped + (pose_feature @ self.posedirs).view(b, n, 3)

@@ -14,7 +14,6 @@ seen from outside (outward normals).
 from __future__ import annotations
 
 import warnings
-import weakref
 
 import torch
 
@@ -37,7 +36,8 @@ class _SparseRows(torch.autograd.Function):
         return gx, None, None
 
 
-_OPERATORS: dict[tuple, tuple] = {}
+_OPERATORS: list[tuple[tuple, torch.Tensor, tuple]] = []  # (key, faces copy, operators), newest last
+_MAX_OPERATORS = 8
 
 
 def _csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape: tuple[int, int]) -> tuple:
@@ -49,13 +49,14 @@ def _csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape: tupl
 
 
 def _operators(faces: torch.Tensor, num_vertices: int, like: torch.Tensor) -> tuple:
-    """Sparse (edge_1, edge_2, incidence) operators of a face list, cached per faces tensor:
+    """Sparse (edge_1, edge_2, incidence) operators of a face list, cached by value (the last eight):
     E_k (F, V) x = x[faces[:, k]] - x[faces[:, 0]], incidence (V, F) sums face values onto their
     vertices; each with its transpose."""
-    key = (id(faces), faces._version, num_vertices, like.dtype, str(like.device))
-    hit = _OPERATORS.get(key)
-    if hit is not None and hit[0]() is faces:
-        return hit[1]
+    key = (tuple(faces.shape), num_vertices, like.dtype, str(like.device))
+    for i, (k, known, ops) in enumerate(_OPERATORS):  # the same face list, by value (views and copies too)
+        if k == key and torch.equal(known, faces.to(known.device, known.dtype)):
+            _OPERATORS.append(_OPERATORS.pop(i))
+            return ops
     f = faces.to(device=like.device, dtype=torch.long)
     F = f.shape[0]
     ar = torch.arange(F, device=like.device)
@@ -65,7 +66,8 @@ def _operators(faces: torch.Tensor, num_vertices: int, like: torch.Tensor) -> tu
     e2 = _csr(torch.cat([ar, ar]), torch.cat([f[:, 2], f[:, 0]]), torch.cat([one, -one]), shape)
     inc = _csr(f.T.reshape(-1), ar.repeat(3), one.repeat(3), (num_vertices, F))
     ops = (e1, e2, inc)
-    _OPERATORS[key] = (weakref.ref(faces, lambda _, k=key: _OPERATORS.pop(k, None)), ops)
+    _OPERATORS.append((key, f.clone(), ops))
+    del _OPERATORS[:-_MAX_OPERATORS]
     return ops
 
 

@@ -154,9 +154,11 @@ class Objective:
         transl: torch.Tensor,
         targets: Targets,
         use_shape_loss: bool,
+        rotmat: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
-        """Per-item (B,) unweighted terms: keypoints, pose_prior, shape_prior [, shape]."""
-        out = self.body(pose, shape, transl)
+        """Per-item (B,) unweighted terms: keypoints, pose_prior, shape_prior [, shape]. ``rotmat``:
+        the pose's rotation matrices when known (``BodyModel.forward``)."""
+        out = self.body(pose, shape, transl) if rotmat is None else self.body(pose, shape, transl, rotmat=rotmat)
         pix, _ = project(out.joints, targets.K)
         terms = {
             "keypoints": losses.keypoint_loss(pix, targets.keypoints, self.kp_sigma),

@@ -37,11 +37,13 @@ def omr(
     theta_star: Theta | None = None
     opt = None
     theta, terms = None, {}
-    for step in parse_schedule(schedule):
+    steps = parse_schedule(schedule)
+    for i, step in enumerate(steps):
+        last = i == len(steps) - 1  # only the result's terms are returned
         if step == "P":
             shape = use_shape_loss and (theta_star is not None or p_cfg.first_shape_loss)
-            theta, terms, opt = p_step(model, targets, objective, p_cfg, shape, theta_star, opt)
+            theta, terms, opt = p_step(model, targets, objective, p_cfg, shape, theta_star, opt, final_terms=last)
         else:
-            theta_star, terms = q_step(theta, targets, objective, q_cfg, use_shape_loss)
+            theta_star, terms = q_step(theta, targets, objective, q_cfg, use_shape_loss, final_terms=last)
             theta = theta_star
     return theta, terms

@@ -32,6 +32,7 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, vmap
 
+from everybody.fit.adam import adam
 from everybody.fit.objective import Objective, Targets
 from everybody.fit.theta import Theta, predict_theta, theta_distance
 from everybody.losses import camera_scale_positivity
@@ -343,15 +344,6 @@ class PerSampleRegressor:
                 st.step(grad, group["lr"], tuple(group["betas"]), group["eps"])
 
 
-def _adam(params: list[Tensor], lr: float) -> torch.optim.Optimizer:
-    """Adam, fused where the device supports it (one pass over the B stacked weight copies,
-    about 5x the default implementation on a CPU)."""
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, ValueError):
-        return torch.optim.Adam(params, lr=lr)
-
-
 def p_step(
     model: PerSampleRegressor,
     targets: Targets,
@@ -360,27 +352,32 @@ def p_step(
     use_shape_loss: bool = True,
     theta_star: Theta | None = None,
     optimizer: torch.optim.Optimizer | None = None,
+    final_terms: bool = True,
 ) -> tuple[Theta, dict[str, Tensor], torch.optim.Optimizer]:
     """Fine-tune ``model``'s per-sample weights in place; returns Phi_alpha(I), its terms and the optimiser.
 
     The loss is ``PStepConfig``'s (L_2D [+ L_shape with ``use_shape_loss``] [+ priors] [+ camera
     scale]); with ``theta_star`` (OMR's Eq. 7) the term ||Theta - Theta*||^2 is added. Passing the
     returned optimiser back keeps Adam's moments across the P-steps of one OMR schedule.
+    ``final_terms=False`` skips evaluating the result's terms (returned empty): a step inside a
+    schedule only hands Theta on.
     """
     cfg = config or PStepConfig()
     crop = model.net.config.crop_size
     x = targets.proxy
     opt = optimizer
     if opt is None:
-        opt = _adam(model.trainable_tensors(x), cfg.lr)
+        opt = adam(model.trainable_tensors(x), cfg.lr)
         model.reset_fixed()
     for group in opt.param_groups:
         group["lr"] = cfg.lr
+    if theta_star is not None and theta_star.rotmat is None:  # converted once, not per iteration
+        theta_star = Theta(theta_star.pose, theta_star.shape, theta_star.transl, theta_star.rotations())
     for _ in range(cfg.iters):
         opt.zero_grad(set_to_none=True)
         pred = model(x)
         theta = predict_theta(pred, targets, crop)
-        terms = objective.terms(theta.pose, theta.shape, theta.transl, targets, use_shape_loss)
+        terms = objective.terms(theta.pose, theta.shape, theta.transl, targets, use_shape_loss, theta.rotmat)
         total = objective.total(terms if cfg.priors else {k: terms[k] for k in DATA_TERMS if k in terms})
         if cfg.camera_scale:
             total = total + objective.weights.cam_scale * camera_scale_positivity(pred.cam[:, 0])
@@ -396,5 +393,5 @@ def p_step(
     with torch.no_grad():
         pred = model(x)
         theta = predict_theta(pred, targets, crop)
-        terms = objective.terms(theta.pose, theta.shape, theta.transl, targets, use_shape_loss)
+        terms = objective.terms(theta.pose, theta.shape, theta.transl, targets, use_shape_loss, theta.rotmat) if final_terms else {}
     return theta.detach(), terms, opt

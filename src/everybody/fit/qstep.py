@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 
 from everybody.body.base import BodyModel
+from everybody.fit.adam import adam
 from everybody.fit.objective import Objective, Targets
 from everybody.fit.theta import Theta
 
@@ -33,26 +34,31 @@ def q_step(
     objective: Objective,
     config: QStepConfig | None = None,
     use_shape_loss: bool = True,
+    final_terms: bool = True,
 ) -> tuple[Theta, dict[str, torch.Tensor]]:
-    """Run the Q-step from ``theta0`` for a whole batch at once; returns Theta* and its final terms."""
+    """Run the Q-step from ``theta0`` for a whole batch at once; returns Theta* and its final terms
+    (``final_terms=False``: not evaluated, returned empty)."""
     cfg = config or QStepConfig()
     pose = theta0.pose.detach().clone().requires_grad_()
     shape = theta0.shape.detach().clone().requires_grad_()
     transl = theta0.transl.detach().clone().requires_grad_()
-    opt = torch.optim.Adam(
+    opt = adam(
         [
             {"params": [pose], "lr": cfg.lr},
             {"params": [shape], "lr": cfg.lr * cfg.shape_lr_scale},
             {"params": [transl], "lr": cfg.lr * cfg.transl_lr_scale},
-        ]
+        ],
+        cfg.lr,
     )
     for _ in range(cfg.iters):
         opt.zero_grad(set_to_none=True)
         terms = objective.terms(pose, shape, transl, targets, use_shape_loss)
         objective.total(terms).sum().backward()
         opt.step()
-    with torch.no_grad():
-        terms = objective.terms(pose, shape, transl, targets, use_shape_loss)
+    terms = {}
+    if final_terms:
+        with torch.no_grad():
+            terms = objective.terms(pose, shape, transl, targets, use_shape_loss)
     return Theta(pose.detach(), shape.detach(), transl.detach()), terms
 
 
@@ -94,7 +100,7 @@ def smplify(
     stage1 = Targets(**{**targets.__dict__, "keypoints": kp_torso})
     glob = theta.pose[:, :1].clone().requires_grad_()
     transl = theta.transl.clone().requires_grad_()
-    opt = torch.optim.Adam([glob, transl], lr=cfg.lr)
+    opt = adam([glob, transl], cfg.lr)
     for _ in range(cfg.stage1_iters):
         opt.zero_grad(set_to_none=True)
         pose = torch.cat([glob, theta.pose[:, 1:]], 1)

@@ -185,10 +185,9 @@ def recover(
         n = len(cands)
         stacked = Theta(*(torch.cat([getattr(c, k) for c in cands]) for k in ("pose", "shape", "transl")))
         rep = sub.select(torch.arange(sub.batch_size, device=bad.device).repeat(n))
-        fitted, _ = q_step(stacked, rep, objective, QStepConfig(iters=cfg.iters, lr=cfg.lr), use_shape_loss)
+        fitted, new_terms = q_step(stacked, rep, objective, QStepConfig(iters=cfg.iters, lr=cfg.lr), use_shape_loss)
         with torch.no_grad():  # score everything by the same objective, the kept fit included
             old = objective.total(objective.terms(base.pose, base.shape, base.transl, sub, use_shape_loss))
-            new_terms = objective.terms(fitted.pose, fitted.shape, fitted.transl, rep, use_shape_loss)
             new = objective.total(new_terms).view(n, -1)
         best, arg = new.min(0)
         better = torch.isfinite(best) & (best < old)

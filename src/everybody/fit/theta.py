@@ -20,19 +20,26 @@ from everybody.regressor.proxy import cam_to_translation
 
 @dataclass
 class Theta:
-    """Mesh parameters of a batch: pose (B, J, 3) axis-angle, shape (B, S), transl (B, 3) metres."""
+    """Mesh parameters of a batch: pose (B, J, 3) axis-angle, shape (B, S), transl (B, 3) metres;
+    rotmat (B, J, 3, 3) the pose's rotation matrices where known (a regressor's output), else None."""
 
     pose: torch.Tensor
     shape: torch.Tensor
     transl: torch.Tensor
+    rotmat: torch.Tensor | None = None
 
     def detach(self) -> Theta:
-        return Theta(self.pose.detach(), self.shape.detach(), self.transl.detach())
+        rot = None if self.rotmat is None else self.rotmat.detach()
+        return Theta(self.pose.detach(), self.shape.detach(), self.transl.detach(), rot)
+
+    def rotations(self) -> torch.Tensor:
+        """(B, J, 3, 3) the pose's rotation matrices (``rotmat``, or converted from ``pose``)."""
+        return self.rotmat if self.rotmat is not None else roma.rotvec_to_rotmat(self.pose)
 
 
 def theta_distance(a: Theta, b: Theta) -> torch.Tensor:
     """||Theta_a - Theta_b||^2 per item (B,): rotation matrices, phenotypes, translation."""
-    rot = rotation_distance_sq(roma.rotvec_to_rotmat(a.pose), roma.rotvec_to_rotmat(b.pose))
+    rot = rotation_distance_sq(a.rotations(), b.rotations())
     return rot + (a.shape - b.shape).square().sum(-1) + (a.transl - b.transl).square().sum(-1)
 
 
@@ -40,4 +47,4 @@ def predict_theta(pred: RegressorOutput, targets: Targets, crop_size: int) -> Th
     """Regressor outputs -> Theta in the dataset camera (weak camera of the ``crop_size`` px crop ->
     perspective translation, ``regressor.cam_to_translation``)."""
     transl = cam_to_translation(pred.cam, targets.boxes, targets.K, crop_size)
-    return Theta(pred.pose, pred.shape, transl)
+    return Theta(pred.pose, pred.shape, transl, pred.rotmat)
