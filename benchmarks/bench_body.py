@@ -1,6 +1,9 @@
-"""Body-model speed: forward + backward at B = 64 through the adapter and directly on anny.
+"""Body-model speed: forward + backward through the adapter and directly on anny.
 
-Prints one JSON object. The adapter's overhead is the ratio adapter / direct in the same run.
+Prints one JSON object. The adapter's overhead is the ratio adapter / direct in the same run;
+``lean_speedup`` is the adapter with Anny's own forward (``lean_forward = False``) over the
+adapter's lean forward (``body.anny_lean``, the default), timed in the same turns. B = 64 on both
+meshes, and B = 1 on the fit's coarse mesh (one photo's fit, where the operation count rules).
 """
 
 from __future__ import annotations
@@ -42,13 +45,22 @@ def bench(topology: str, b: int = 64) -> dict:
         joints = torch.einsum("kn,bnc->bkc", model.coco_regressor, out["vertices"])
         (out["vertices"].square().sum() + joints.sum()).backward()
 
-    t_adapter = best_of(adapter)
-    t_direct = best_of(direct)
+    def reference():
+        model.lean_forward = False
+        try:
+            adapter()
+        finally:
+            model.lean_forward = True
+
+    reps = 5 if b > 8 else 41  # milliseconds per call at B = 1: the median of more of them
+    t_adapter, t_direct, t_ref = (best_of(f, repeats=reps, warmup=3) for f in (adapter, direct, reference))
     return {
         "topology": topology,
         "vertices": model.num_vertices,
         "batch": b,
         "adapter_fwd_bwd_ms": round(t_adapter * 1e3, 2),
+        "adapter_anny_forward_fwd_bwd_ms": round(t_ref * 1e3, 2),
+        "lean_speedup": round(t_ref / t_adapter, 2),
         "direct_anny_fwd_bwd_ms": round(t_direct * 1e3, 2),
         "overhead_ratio": round(t_adapter / t_direct, 3),
     }
@@ -59,7 +71,7 @@ def main() -> None:
     res = {
         "benchmark": "body",
         "machine": f"{platform.machine()} cpu, {torch.get_num_threads()} threads",
-        "results": [bench("anny"), bench("notoes_collapse10pc")],
+        "results": [bench("anny"), bench("notoes_collapse10pc"), bench("notoes_collapse10pc", b=1)],
     }
     print(json.dumps(res, indent=1))
 

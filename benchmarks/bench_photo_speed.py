@@ -1,13 +1,15 @@
 """Speed of the photo path, end to end; prints JSON.
 
 1. One photo (matplotlib's Grace Hopper portrait) through ``everybody fit PHOTO --out OUT`` in a
-   fresh process, as a user runs it (warm caches: Anny's and the kernels'), wall time; then the
-   same in-process with the time of each stage (detect, fit, outputs).
+   fresh process, as a user runs it (warm caches: Anny's and the kernels'), wall time, ``--repeat``
+   times (default 5: the median is the figure, every run is listed, as single runs vary by a
+   second on a shared VM); then the same in-process with the time of each stage (detect, fit,
+   outputs).
 2. A folder of ``--n`` photos (default 64) of different sizes, made from the two sample photos
    that ship in packages (random crops and scales), through ``fit_photos`` at the default batch:
    seconds per photo and per stage.
 
-    python benchmarks/bench_photo_speed.py [--n 64] [--threads N]
+    python benchmarks/bench_photo_speed.py [--n 64] [--repeat 5] [--threads N]
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--repeat", type=int, default=5, help="fresh-process runs of the one-photo command")
     args = ap.parse_args()
     import torch
 
@@ -62,11 +65,16 @@ def main() -> None:
         env = dict(os.environ)
         if args.threads:
             env["OMP_NUM_THREADS"] = str(args.threads)
-        t = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "everybody.cli", "fit", str(one), "--out", str(work / "cli")],
-                           env=env, capture_output=True, text=True)  # fmt: skip
-        res["one_photo_cli_seconds"] = round(time.perf_counter() - t, 2)
-        res["one_photo_cli_rc"] = r.returncode
+        runs, codes = [], []
+        for k in range(max(1, args.repeat)):
+            t = time.perf_counter()
+            r = subprocess.run([sys.executable, "-m", "everybody.cli", "fit", str(one), "--out", str(work / f"cli{k}")],
+                               env=env, capture_output=True, text=True)  # fmt: skip
+            runs.append(round(time.perf_counter() - t, 2))
+            codes.append(r.returncode)
+        res["one_photo_cli_seconds"] = float(np.median(runs))
+        res["one_photo_cli_runs"] = runs
+        res["one_photo_cli_rc"] = max(codes, key=abs)
         t = time.perf_counter()
         out = fit_photos([one], work / "lib", progress=False)
         res["one_photo_in_process_seconds"] = round(time.perf_counter() - t, 2)

@@ -90,3 +90,34 @@ def test_forked_detection_errors_reach_the_parent(monkeypatch, tmp_path):
         _raises(monkeypatch, tmp_path, Odd("strange"))
     with pytest.raises(RuntimeError, match="ended without a result"):
         _raises(monkeypatch, tmp_path, None)
+
+
+@pytest.mark.skipif(not pipeline.FORK_DETECTION, reason="no fork on this platform")
+def test_a_failed_model_load_stops_the_detector_child(monkeypatch, tmp_path):
+    started = []
+
+    def slow(inputs, out_dir, config=None, *, progress=True):
+        import time
+
+        time.sleep(60)  # would outlive the parent's failure
+        return {}
+
+    def broken(cfg, device, regressor):
+        raise OSError("regressor: cannot read the weights")
+
+    real = pipeline._ForkedDetection
+
+    def spy(*a, **k):
+        child = real(*a, **k)
+        started.append(child.pid)
+        return child
+
+    monkeypatch.setattr(pipeline, "detect_photos", slow)
+    monkeypatch.setattr(pipeline, "_prefetch", broken)
+    monkeypatch.setattr(pipeline, "_fork_is_safe", lambda: True)
+    monkeypatch.setattr(pipeline, "_ForkedDetection", spy)
+    with pytest.raises(OSError, match="cannot read the weights"):
+        pipeline.fit_photos([tmp_path], tmp_path / "out", FAST, progress=False)
+    (pid,) = started
+    with pytest.raises(ChildProcessError):  # already reaped: no child left behind
+        os.waitpid(pid, os.WNOHANG)

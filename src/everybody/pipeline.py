@@ -13,8 +13,9 @@ While the detector runs, this process loads what the fit and the outputs need (t
 both Anny meshes, the warp kernels, the mesh and geometry libraries). On Linux the detector runs
 in a forked child process with one torch thread (as PyTorch's DataLoader workers do), so the
 two overlap on two cores; a thread could not, as both are mostly Python under one interpreter
-lock. Elsewhere, with ``FORK_DETECTION = False``, or where MediaPipe is already loaded in this
-process (its native state does not survive a fork), the detector runs in a thread beside them.
+lock. Elsewhere, with ``FORK_DETECTION = False``, in a process that runs other Python threads, or
+where MediaPipe is already loaded (its native state does not survive a fork), the detector runs
+in a thread beside them.
 The child reports its result as JSON through a pipe; its errors are raised here.
 """
 
@@ -23,7 +24,9 @@ from __future__ import annotations
 import builtins
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -76,7 +79,11 @@ def fit_photos(
     t0 = time.perf_counter()
     child = _ForkedDetection(inputs, data_dir, photo_config, progress) if _fork_is_safe() else None
     if child is not None:
-        regressor = _prefetch(cfg, device, regressor)
+        try:
+            regressor = _prefetch(cfg, device, regressor)
+        except BaseException:
+            child.kill()
+            raise
         stats = child.result()
     else:
         with ThreadPoolExecutor(1, thread_name_prefix="prefetch") as pool:
@@ -99,10 +106,12 @@ def fit_photos(
 
 
 def _fork_is_safe() -> bool:
-    """Fork the detector only where ``FORK_DETECTION`` allows it and MediaPipe has not been loaded
-    in this process yet: its native threads and state do not survive a fork (the child aborts).
-    Once it is loaded, detecting here costs no import, and the thread path is used."""
-    return FORK_DETECTION and "mediapipe" not in sys.modules
+    """Fork the detector only where ``FORK_DETECTION`` allows it, from a process running no other
+    Python thread (a forked child gets only the calling thread, and locks held by the others stay
+    locked), and where MediaPipe has not been loaded yet: its native threads and state do not
+    survive a fork (the child aborts). Otherwise the thread path is used; once MediaPipe is
+    loaded, detecting in this process costs no import anyway."""
+    return FORK_DETECTION and threading.active_count() == 1 and "mediapipe" not in sys.modules
 
 
 class _ForkedDetection:
@@ -133,6 +142,15 @@ class _ForkedDetection:
             finally:
                 os._exit(code)
         os.close(write)
+
+    def kill(self) -> None:
+        """Stop the child (this process failed before it needed the detections)."""
+        try:
+            os.kill(self.pid, signal.SIGTERM)
+            os.waitpid(self.pid, 0)
+        except OSError:
+            pass
+        os.close(self._read)
 
     def result(self) -> dict[str, Any]:
         with os.fdopen(self._read, "r", encoding="utf-8") as f:
