@@ -267,19 +267,26 @@ def _one_person(
 ) -> None:
     """Fill ``row`` for one fitted person and write its files (see ``write_person_outputs``).
 
-    The measurements (``measure_body``: about 140 cuts of the rest mesh) run in a second thread
-    while the fit checks and the pictures are made: on two cores the two overlap."""
+    The measurements (``measure_body``: about 140 cuts of the rest mesh) and the mesh file run in a
+    second thread while the fit checks and the pictures are made: on two cores the two overlap."""
     rest_frame(fit["body_model"])  # unknown model families fail here, before any file is written
     verts = torch.from_numpy(fit["vertices"]).float()
     if verts.shape[0] != pb.vertex_parts.shape[0]:
         raise ValueError(f"{row['stem']}: {verts.shape[0]} vertices but the topology has {pb.vertex_parts.shape[0]}")
+    mesh_path = out / "meshes" / f"{row['stem']}.{fmt}"
+
+    def measure_and_export() -> tuple[dict[str, Any], float]:
+        m = measure_body(fit["rest_vertices"], pb.faces, pb.vertex_parts, fit.get("anthropometry"),
+                         body_model=fit["body_model"])  # fmt: skip
+        s = scale_factor(m["height_m"], height)
+        export_mesh(mesh_path, to_viewer_frame(verts * s), pb.faces, pb.face_parts)
+        return m, s
+
     with ThreadPoolExecutor(1, thread_name_prefix="measure") as pool:
-        measured = pool.submit(measure_body, fit["rest_vertices"], pb.faces, pb.vertex_parts, fit.get("anthropometry"),
-                               body_model=fit["body_model"])  # fmt: skip
+        measured = pool.submit(measure_and_export)
         checks = _checks_and_pictures(row, fit, verts, pb, ds, raw, out, pictures)
-        m = measured.result()
+        m, s = measured.result()
     g = m.pop("girths")
-    s = scale_factor(m["height_m"], height)
     m = scale_measurements(m, s)
     row.update(m)
     row["scale_factor"] = s
@@ -287,8 +294,6 @@ def _one_person(
     row["girth_levels_m"] = {k: round(v * s, 4) for k, v in (("chest", g.chest_level_m), ("hip", g.hip_level_m),
                                                             ("waist", g.waist_level_m))}  # fmt: skip
     row["warnings"] = [f"measurement: {n}" for n in g.notes] + checks
-    mesh_path = out / "meshes" / f"{row['stem']}.{fmt}"
-    export_mesh(mesh_path, to_viewer_frame(verts * s), pb.faces, pb.face_parts)
     row["mesh"] = _rel(mesh_path, out)
 
 

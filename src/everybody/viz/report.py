@@ -93,12 +93,15 @@ def _num(v: Any, scale: float = 1.0, unit: str = "", nd: int = 1) -> str:
 
 
 def _data_uri(path: Path, photo: bool) -> str | None:
-    """Base64 data URI of an image file, downscaled; JPEG for photos, PNG for mesh views."""
+    """Base64 data URI of an image file, downscaled; JPEG for photos, PNG for mesh views (a view
+    PNG that needs no downscaling is embedded as written: re-encoding it cost 40 ms a view)."""
     if not path.is_file():
         return None
     with Image.open(path) as im:
-        im = im.convert("RGB")
         side = MAX_PHOTO_SIDE if photo else MAX_VIEW_SIDE
+        if not photo and im.format == "PNG" and max(im.size) <= side:
+            return f"data:image/png;base64,{base64.b64encode(path.read_bytes()).decode('ascii')}"
+        im = im.convert("RGB")
         if max(im.size) > side:
             k = side / max(im.size)
             im = im.resize((max(1, round(im.width * k)), max(1, round(im.height * k))), Image.LANCZOS)
