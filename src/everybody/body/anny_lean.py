@@ -3,8 +3,8 @@
 A fit evaluates the body model 180 times per image (OMR 5P4Q), at batch 1 for one photo. There
 the cost is the number of tensor operations, not their size: Anny's general forward takes about
 700 operations forward (1450 with the backward pass) for one body. ``LeanAnny`` computes the same
-function of (joint rotations, phenotypes, local changes) for the configuration the adapter builds
-(cached bone orientations, ``local-ref`` poses, rotation-only deltas) in about 120:
+function of (joint rotations, phenotypes) for the configuration the adapter builds (cached bone
+orientations, ``local-ref`` poses, rotation-only deltas, no local changes) in about 300 (710):
 
 * phenotype blendshape coefficients: the piecewise-linear weights of every phenotype at once
   (one ``searchsorted`` over a padded anchor table) instead of one interpolation per phenotype;
@@ -52,8 +52,8 @@ class LeanAnny(torch.nn.Module):
     """``raw``'s forward up to skinning: ``coefficients``, ``rest`` and ``transforms`` (shapes below).
 
     Built from an ``anny.Anny`` for which ``supports(raw)``; its constant tensors are buffers, so
-    ``.to()`` moves them with the adapter. The other phenotypes (cup size, firmness, races) stay at
-    Anny's default 0.5 unless ``raw`` exposes them, as in ``raw.forward``.
+    ``.to()`` moves them with the adapter. Phenotypes ``raw`` does not expose (cup size, firmness,
+    the races) stay at Anny's default 0.5, as in ``raw.forward``.
     """
 
     def __init__(self, raw: torch.nn.Module) -> None:
