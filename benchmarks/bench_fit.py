@@ -73,8 +73,12 @@ def main() -> None:
             f"sec_per_image_batch{args.batch}": round(tb / args.batch, 3),
             "throughput_gain": round(t1 / (tb / args.batch), 2),
         }
+    import resource  # peak resident memory of this whole run (Linux: kilobytes)
+
+    peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(json.dumps({
         "benchmark": "fit",
+        "peak_rss_gb": round(peak_gb, 2),
         "device": args.device,
         "machine": f"{platform.machine()}, {torch.get_num_threads()} threads",
         "settings": {"schedule": base.schedule, "iters_per_step": base.p_step.iters, "mask_crop": base.mask_crop,
