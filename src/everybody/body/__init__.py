@@ -10,10 +10,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from everybody.body.anny import load_anny
 from everybody.body.base import BodyModel, BodyOutput
 from everybody.body.parts import NUM_PARTS, PART_NAMES
-from everybody.body.smpl import load_smpl
+
+# The adapters are imported on use: ``anny`` pulls roma and with it ``torch._dynamo`` (1.3 s), which
+# the keypoint tables and the dataset readers (``everybody.body.keypoints``, ``everybody.data``) and
+# the photo detector do not need.
 
 __all__ = ["BodyModel", "BodyOutput", "PART_NAMES", "NUM_PARTS", "load", "load_for_id"]
 
@@ -22,8 +24,12 @@ def load(name: str = "anny", **kwargs: Any) -> BodyModel:
     """Load a body model by name: "anny" (kwargs: topology, local_changes, dtype, device)
     or "smpl" (kwargs: model_path, gender)."""
     if name == "anny":
+        from everybody.body.anny import load_anny
+
         return load_anny(**kwargs)
     if name == "smpl":
+        from everybody.body.smpl import load_smpl
+
         return load_smpl(**kwargs)
     raise ValueError(f"unknown body model {name!r}: expected 'anny' or 'smpl'")
 
