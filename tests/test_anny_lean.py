@@ -135,3 +135,12 @@ def test_vertex_normals_by_sparse_products_match_index_add(shape):
     (g_ref,) = torch.autograd.grad((ref * w).sum(), v)
     (g_out,) = torch.autograd.grad((out * w).sum(), v)
     assert torch.allclose(g_out, g_ref, atol=1e-10)
+
+
+def test_vertex_normals_in_half_precision_take_the_gather_path():
+    faces = torch.tensor([[0, 1, 2], [0, 2, 3]])
+    v = torch.tensor([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    for dtype in (torch.float32, torch.bfloat16):
+        n = vertex_normals(v.to(dtype), faces)
+        assert n.dtype == dtype
+        assert torch.allclose(n.float(), torch.tensor([0.0, 0, 1]).expand(4, 3), atol=1e-2)

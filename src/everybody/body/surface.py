@@ -78,16 +78,27 @@ def _apply_rows(op: tuple, x: torch.Tensor) -> torch.Tensor:
     return y.reshape(*lead, *y.shape[-2:])
 
 
+_SPARSE_DTYPES = (torch.float32, torch.float64)  # others take the gather / index_add path
+
+
 def face_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """(..., F, 3) face normals scaled by twice the face area (outward for CCW faces)."""
+    if vertices.dtype not in _SPARSE_DTYPES:
+        a, b, c = (vertices[..., faces[:, k], :] for k in range(3))
+        return torch.linalg.cross(b - a, c - a)
     e1, e2, _ = _operators(faces, vertices.shape[-2], vertices)
     return torch.linalg.cross(_apply_rows(e1, vertices), _apply_rows(e2, vertices))
 
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """(..., V, 3) unit vertex normals: the area-weighted mean of the adjacent faces' normals."""
-    _, _, inc = _operators(faces, vertices.shape[-2], vertices)
-    acc = _apply_rows(inc, face_normals(vertices, faces))
+    fn = face_normals(vertices, faces)
+    if vertices.dtype in _SPARSE_DTYPES:
+        acc = _apply_rows(_operators(faces, vertices.shape[-2], vertices)[2], fn)
+    else:
+        acc = torch.zeros_like(vertices)
+        for k in range(3):
+            acc = acc.index_add(-2, faces[:, k], fn)
     return acc / acc.norm(dim=-1, keepdim=True).clamp_min(eps)
 
 
