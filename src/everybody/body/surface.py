@@ -81,21 +81,26 @@ def _apply_rows(op: tuple, x: torch.Tensor) -> torch.Tensor:
 _SPARSE_DTYPES = (torch.float32, torch.float64)  # others take the gather / index_add path
 
 
+def _sparse_face_normals(vertices: torch.Tensor, ops: tuple) -> torch.Tensor:
+    e1, e2, _ = ops
+    return torch.linalg.cross(_apply_rows(e1, vertices), _apply_rows(e2, vertices))
+
+
 def face_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """(..., F, 3) face normals scaled by twice the face area (outward for CCW faces)."""
-    if vertices.dtype not in _SPARSE_DTYPES:
-        a, b, c = (vertices[..., faces[:, k], :] for k in range(3))
-        return torch.linalg.cross(b - a, c - a)
-    e1, e2, _ = _operators(faces, vertices.shape[-2], vertices)
-    return torch.linalg.cross(_apply_rows(e1, vertices), _apply_rows(e2, vertices))
+    if vertices.dtype in _SPARSE_DTYPES:
+        return _sparse_face_normals(vertices, _operators(faces, vertices.shape[-2], vertices))
+    a, b, c = (vertices[..., faces[:, k], :] for k in range(3))
+    return torch.linalg.cross(b - a, c - a)
 
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """(..., V, 3) unit vertex normals: the area-weighted mean of the adjacent faces' normals."""
-    fn = face_normals(vertices, faces)
-    if vertices.dtype in _SPARSE_DTYPES:
-        acc = _apply_rows(_operators(faces, vertices.shape[-2], vertices)[2], fn)
+    if vertices.dtype in _SPARSE_DTYPES:  # one operator lookup for both products
+        ops = _operators(faces, vertices.shape[-2], vertices)
+        acc = _apply_rows(ops[2], _sparse_face_normals(vertices, ops))
     else:
+        fn = face_normals(vertices, faces)
         acc = torch.zeros_like(vertices)
         for k in range(3):
             acc = acc.index_add(-2, faces[:, k], fn)
